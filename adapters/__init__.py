@@ -1,0 +1,1 @@
+"""Adapters that attach a denoising head to a host matcher."""

@@ -1,0 +1,1 @@
+"""diffreg_plugin: Diff-Reg denoising heads for existing coarse matchers."""

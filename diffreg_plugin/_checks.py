@@ -1,0 +1,82 @@
+"""Input validation shared by the public functions.
+
+Every check raises ``ValueError`` (or ``TypeError`` for a wrong type) with a message that names the
+argument and the expected shape/dtype, so a user never meets a crash deep inside torch.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence, Union
+
+import torch
+
+Dim = Union[int, str, None]  # an int fixes a size, a str names a size shared between arguments
+
+
+def check_tensor(
+    name: str,
+    x: object,
+    shape: Sequence[Dim],
+    *,
+    sizes: Optional[dict] = None,
+    floating: bool = False,
+    dtype: Optional[torch.dtype] = None,
+    finite: bool = False,
+) -> torch.Tensor:
+    """Check that ``x`` is a tensor of the given symbolic shape.
+
+    Args:
+        name: the argument's name, used in the error message.
+        x: the value to check.
+        shape: one entry per dimension: an int (exact size), a str (a named size, bound on first use
+            in ``sizes`` and checked against later uses), or None (any size).
+        sizes: dict of named sizes shared between several calls (updated in place).
+        floating: require a floating point dtype.
+        dtype: require exactly this dtype.
+        finite: require all entries finite (no NaN/Inf).
+
+    Returns:
+        ``x`` unchanged.
+    """
+    spec = "(" + ", ".join("*" if d is None else str(d) for d in shape) + ")"
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor of shape {spec}, got {type(x).__name__}")
+    if x.dim() != len(shape):
+        raise ValueError(f"{name}: expected shape {spec}, got {tuple(x.shape)}")
+    sizes = {} if sizes is None else sizes
+    for axis, (want, got) in enumerate(zip(shape, x.shape)):
+        if isinstance(want, int) and want != got:
+            raise ValueError(f"{name}: expected shape {spec}, got {tuple(x.shape)} (dim {axis})")
+        if isinstance(want, str):
+            bound = sizes.setdefault(want, got)
+            if bound != got:
+                raise ValueError(
+                    f"{name}: expected shape {spec} with {want}={bound}, got {tuple(x.shape)}"
+                )
+    if dtype is not None and x.dtype != dtype:
+        raise ValueError(f"{name}: expected dtype {dtype}, got {x.dtype}")
+    if floating and not x.is_floating_point():
+        raise ValueError(f"{name}: expected a floating point tensor, got dtype {x.dtype}")
+    if finite and x.numel() > 0 and not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name}: contains NaN or Inf values")
+    return x
+
+
+def check_mask(
+    name: str, mask: Optional[torch.Tensor], batch: int, length: int, device: torch.device
+) -> torch.Tensor:
+    """Return a bool mask of shape (batch, length); None means all valid."""
+    if mask is None:
+        return torch.ones(batch, length, dtype=torch.bool, device=device)
+    check_tensor(name, mask, (batch, length), dtype=torch.bool)
+    if mask.device != device:
+        raise ValueError(f"{name}: expected device {device}, got {mask.device}")
+    return mask
+
+
+def check_same_device(**tensors: Optional[torch.Tensor]) -> None:
+    """Raise when the given tensors (None ignored) are not all on one device."""
+    devices = {n: t.device for n, t in tensors.items() if t is not None}
+    if len(set(devices.values())) > 1:
+        listing = ", ".join(f"{n} on {d}" for n, d in devices.items())
+        raise ValueError(f"all inputs must be on one device, got {listing}")

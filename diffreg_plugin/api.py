@@ -1,0 +1,386 @@
+"""The public contract: the condition a host hands over, the abstract denoiser, its outputs.
+
+Tensor conventions (used by every module of the library):
+
+- Matching matrices are ``(B, M, N)``: rows are side 0 (the source: image 0, the source cloud, or the
+  point cloud in 2D-3D), columns are side 1. Dustbin rows/columns exist only inside projections.
+- Masks ``mask0 (B, M)`` and ``mask1 (B, N)`` are bool, True = valid. Every matrix the library
+  returns is exactly 0 at invalid entries; a padded item gives the same result as the item alone.
+- Timesteps ``t (B,)`` are int64, one per item, in ``[0, T)``.
+- Positions ``pos0 (B, M, D0)`` and ``pos1 (B, N, D1)`` with D in {2, 3}.
+- Names: feats0/feats1, mask0/mask1, x_t (noisy matrix), x0 (clean matrix), t, eps (noise).
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+from typing import Any, ClassVar, Mapping, NamedTuple, Optional
+
+import torch
+from torch import Tensor, nn
+
+from ._checks import check_mask, check_same_device, check_tensor
+from .config import Config
+from .diffusion import DDIMSampler, NoiseSchedule, q_sample, sample_noise
+from .registry import DENOISERS, LOSSES, PROJECTIONS
+
+
+@dataclasses.dataclass(frozen=True)
+class MatchingCondition:
+    """What the host knows about one batch of pairs; the denoiser is conditioned on it.
+
+    Attributes:
+        feats0: side-0 features, (B, M, C0).
+        feats1: side-1 features, (B, N, C1).
+        mask0: side-0 validity, (B, M) bool; None = all valid (filled in on construction).
+        mask1: side-1 validity, (B, N) bool; None = all valid.
+        pos0: side-0 positions, (B, M, D0), optional.
+        pos1: side-1 positions, (B, N, D1), optional.
+        prior: the host's own matching matrix, (B, M, N), optional (warm starts, priors).
+        extras: anything else a specific denoiser needs (grid sizes, depth, ...).
+    """
+
+    feats0: Tensor
+    feats1: Tensor
+    mask0: Optional[Tensor] = None
+    mask1: Optional[Tensor] = None
+    pos0: Optional[Tensor] = None
+    pos1: Optional[Tensor] = None
+    prior: Optional[Tensor] = None
+    extras: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        sizes: dict = {}
+        check_tensor("feats0", self.feats0, ("B", "M", None), sizes=sizes, floating=True)
+        check_tensor("feats1", self.feats1, ("B", "N", None), sizes=sizes, floating=True)
+        check_same_device(
+            feats0=self.feats0, feats1=self.feats1, mask0=self.mask0, mask1=self.mask1,
+            pos0=self.pos0, pos1=self.pos1, prior=self.prior,
+        )  # fmt: skip
+        for name in ("feats0", "feats1"):
+            check_tensor(name, getattr(self, name), ("B", None, None), sizes=sizes, finite=True)
+        B, M, N = sizes["B"], sizes["M"], sizes["N"]
+        device = self.feats0.device
+        object.__setattr__(self, "mask0", check_mask("mask0", self.mask0, B, M, device))
+        object.__setattr__(self, "mask1", check_mask("mask1", self.mask1, B, N, device))
+        if self.pos0 is not None:
+            check_tensor("pos0", self.pos0, (B, M, None), floating=True, finite=True)
+        if self.pos1 is not None:
+            check_tensor("pos1", self.pos1, (B, N, None), floating=True, finite=True)
+        for name in ("pos0", "pos1"):
+            pos = getattr(self, name)
+            if pos is not None and pos.shape[-1] not in (2, 3):
+                raise ValueError(f"{name}: expected (B, L, 2) or (B, L, 3), got {tuple(pos.shape)}")
+        if self.prior is not None:
+            check_tensor("prior", self.prior, (B, M, N), floating=True, finite=True)
+
+    @property
+    def batch_size(self) -> int:
+        return self.feats0.shape[0]
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(B, M, N) of the matching matrices for this condition."""
+        return (self.feats0.shape[0], self.feats0.shape[1], self.feats1.shape[1])
+
+    @property
+    def pair_mask(self) -> Tensor:
+        """(B, M, N) bool, True where both the row and the column are valid."""
+        return self.mask0[:, :, None] & self.mask1[:, None, :]
+
+    @property
+    def device(self) -> torch.device:
+        return self.feats0.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.feats0.dtype
+
+
+class Tokens(NamedTuple):
+    """Token sequences flowing embed -> transformer -> logits.
+
+    tok0 (B, M, d), tok1 (B, N, d); pe0/pe1 are optional positional codes that the attention
+    layers consume (e.g. rotary codes (B, L, d, 2)), None when the denoiser uses none.
+    """
+
+    tok0: Tensor
+    tok1: Tensor
+    pe0: Optional[Tensor] = None
+    pe1: Optional[Tensor] = None
+
+
+class DenoiseOutput(NamedTuple):
+    """One denoise step: ``matrix`` = projected estimate of E0 (B, M, N), ``logits`` (B, M, N)."""
+
+    matrix: Tensor
+    logits: Tensor
+
+
+class LossOutput(NamedTuple):
+    """``loss`` scalar; ``x0_pred`` (B, M, N) the projected prediction; ``t`` (B,) the timesteps."""
+
+    loss: Tensor
+    x0_pred: Tensor
+    t: Tensor
+
+
+class SampleOutput(NamedTuple):
+    """Reverse sampling result.
+
+    matrix: the final projected matching matrix, (B, M, N).
+    timesteps: the visited timesteps, (S,) int64, descending.
+    trajectory: the E0 estimate after every step, a list of S tensors (B, M, N), or None.
+    """
+
+    matrix: Tensor
+    timesteps: Tensor
+    trajectory: Optional[list] = None
+
+
+@dataclasses.dataclass(frozen=True)
+class DenoiserConfig(Config):
+    """Options every denoiser shares. Subclass it (frozen) to add head-specific options.
+
+    d_model, n_layers (attention layers, alternating self and cross), n_heads: transformer size.
+    projection / projection_options: the registered feasible-set projection of the logits.
+    input_scale: the noisy matrix is multiplied by this before its projection (a temperature).
+    sinkhorn_iters: iterations of the ``sinkhorn`` projection. dustbin: learnable dustbin score.
+    embedding / embedding_options: the registered match-to-warp embedding.
+    noise: "gaussian" or "rigid" (f(eps) = (|eps| mod 1) sign(eps) rigid_eta).
+    schedule, num_timesteps: the noise schedule ("cosine" or "linear").
+    timestep_embedding: add a sinusoidal embedding of t to the tokens (the official code has none).
+    loss: "focal" or "nll"; focal_alpha, focal_gamma: the focal loss's constants.
+    spacing: default timestep spacing of ``sample`` ("trailing", "linspace", "diffreg").
+    warm_start_t: default start timestep when ``sample`` gets an ``init`` matrix.
+    """
+
+    d_model: int = 64
+    n_layers: int = 4
+    n_heads: int = 4
+    projection: str = "sinkhorn"
+    projection_options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    input_scale: float = 10.0
+    sinkhorn_iters: int = 20
+    dustbin: bool = False
+    dustbin_init: float = 1.0
+    embedding: str = "soft_warp"
+    embedding_options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    noise: str = "gaussian"
+    rigid_eta: float = 1.5
+    schedule: str = "cosine"
+    num_timesteps: int = 1000
+    timestep_embedding: bool = False
+    loss: str = "focal"
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    spacing: str = "trailing"
+    warm_start_t: int = 300
+
+    def __post_init__(self) -> None:
+        if self.d_model % self.n_heads:
+            raise ValueError(f"d_model={self.d_model} must be divisible by n_heads={self.n_heads}")
+        if self.n_layers < 0 or self.sinkhorn_iters < 1:
+            raise ValueError("n_layers must be >= 0 and sinkhorn_iters >= 1")
+        if not 0 <= self.warm_start_t < self.num_timesteps:
+            raise ValueError(f"warm_start_t must lie in [0, {self.num_timesteps})")
+
+
+class MatchingMatrixDenoiser(nn.Module, abc.ABC):
+    """A denoising head over matching matrices: embed -> transformer -> logits -> project.
+
+    Subclasses implement the first three stages; ``project``, ``forward``, ``training_loss`` and
+    ``sample`` are shared. The noisy matrix ``x_t`` is projected to the feasible set (with
+    ``input_scale``) before ``embed`` sees it, as in Diff-Reg.
+    """
+
+    config_class: ClassVar[type[DenoiserConfig]] = DenoiserConfig
+
+    def __init__(self, config: Optional[DenoiserConfig] = None, **overrides: Any) -> None:
+        super().__init__()
+        config = config if config is not None else self.config_class()
+        if not isinstance(config, self.config_class):
+            raise TypeError(
+                f"config: expected {self.config_class.__name__}, got {type(config).__name__}"
+            )
+        self.config = config.replace(**overrides) if overrides else config
+        cfg = self.config
+        self.schedule = NoiseSchedule(cfg.schedule, cfg.num_timesteps)
+        self._projection = PROJECTIONS.get(cfg.projection)
+        self._loss_fn = LOSSES.get(cfg.loss)
+        sample_noise((1,), cfg.noise)  # fail at construction on an unknown noise model
+        self.dustbin = nn.Parameter(torch.tensor(float(cfg.dustbin_init))) if cfg.dustbin else None
+
+    # ----- the four stages ---------------------------------------------------------------------
+    @abc.abstractmethod
+    def embed(self, p_t: Tensor, t: Tensor, cond: MatchingCondition) -> Tokens:
+        """Match-to-warp embedding of the projected noisy matrix ``p_t`` (B, M, N) at ``t`` (B,)."""
+
+    @abc.abstractmethod
+    def transformer(self, tokens: Tokens, cond: MatchingCondition) -> Tokens:
+        """Self/cross attention over both sides' tokens."""
+
+    @abc.abstractmethod
+    def logits(self, tokens: Tokens, cond: MatchingCondition) -> Tensor:
+        """Matching logits (B, M, N) from the transformed tokens."""
+
+    def project(self, logits: Tensor, cond: MatchingCondition) -> Tensor:
+        """Project logits (B, M, N) to the feasible set with the configured projection."""
+        return self._projection(logits, cond.mask0, cond.mask1, **self._projection_kwargs())
+
+    def project_noisy(self, x_t: Tensor, cond: MatchingCondition) -> Tensor:
+        """Project the noisy matrix (B, M, N) scaled by ``input_scale``; no learnable dustbin."""
+        kwargs = self._projection_kwargs()
+        if "dustbin" in kwargs and kwargs["dustbin"] is not None:
+            kwargs["dustbin"] = kwargs["dustbin"].detach()
+        return self._projection(x_t * self.config.input_scale, cond.mask0, cond.mask1, **kwargs)
+
+    def _projection_kwargs(self) -> dict:
+        kwargs = dict(self.config.projection_options)
+        if self.config.projection == "sinkhorn":
+            kwargs.setdefault("iters", self.config.sinkhorn_iters)
+            kwargs.setdefault("dustbin", self.dustbin)
+        return kwargs
+
+    # ----- one step, the loss, sampling --------------------------------------------------------
+    def forward(self, x_t: Tensor, t: Tensor, cond: MatchingCondition) -> DenoiseOutput:
+        """One denoise step: predict the clean matrix E0 from ``x_t`` (B, M, N) at ``t`` (B,)."""
+        B, M, N = cond.shape
+        check_tensor("x_t", x_t, (B, M, N), floating=True, finite=True)
+        self._check_timesteps(t, B, x_t.device)
+        tokens = self.embed(self.project_noisy(x_t, cond), t, cond)
+        tokens = self.transformer(tokens, cond)
+        logits = self.logits(tokens, cond)
+        return DenoiseOutput(self.project(logits, cond), logits)
+
+    def training_loss(
+        self,
+        cond: MatchingCondition,
+        target: Tensor,
+        *,
+        t: Optional[Tensor] = None,
+        generator: Optional[torch.Generator] = None,
+    ) -> LossOutput:
+        """Diffusion loss: sample t and noise, noise the target, denoise once, compare to E0.
+
+        Args:
+            cond: the condition (features, masks, positions).
+            target: ground-truth matching matrix E0, (B, M, N), 0/1 (bool or float).
+            t: timesteps (B,) int64; sampled uniformly from [0, T) when None.
+            generator: the random generator for t and the noise (keeps the global stream intact).
+
+        Returns:
+            LossOutput(loss, x0_pred, t). With M = 0 or N = 0 the loss is a zero that is still
+            connected to every parameter (so distributed training sees a gradient for each).
+        """
+        B, M, N = cond.shape
+        check_tensor("target", target, (B, M, N))
+        if not (target.dtype == torch.bool or target.is_floating_point()):
+            raise ValueError(f"target: expected a bool or float 0/1 matrix, got dtype {target.dtype}")
+        x0 = target.to(cond.dtype).masked_fill(~cond.pair_mask, 0.0)
+        if t is None:
+            t = torch.randint(
+                0, self.config.num_timesteps, (B,), generator=generator,
+                device=generator.device if generator is not None else cond.device,
+            ).to(cond.device)  # fmt: skip
+        if M == 0 or N == 0:
+            zero = sum((p.sum() * 0.0 for p in self.parameters()), torch.zeros((), device=x0.device))
+            return LossOutput(zero, x0, t)
+        x_t = q_sample(
+            x0, t, self.config.noise, schedule=self.schedule, generator=generator,
+            rigid_eta=self.config.rigid_eta,
+        ).x_t  # fmt: skip
+        out = self(x_t, t, cond)
+        loss = self._loss_fn(out.matrix, x0, cond.mask0, cond.mask1, **self._loss_kwargs())
+        if self.dustbin is not None and self.config.projection != "sinkhorn":
+            loss = loss + 0.0 * self.dustbin  # keep every parameter in the graph
+        return LossOutput(loss, out.matrix, t)
+
+    def _loss_kwargs(self) -> dict:
+        if self.config.loss == "focal":
+            return {"alpha": self.config.focal_alpha, "gamma": self.config.focal_gamma}
+        return {}
+
+    @torch.no_grad()
+    def sample(
+        self,
+        cond: MatchingCondition,
+        num_steps: int = 4,
+        *,
+        eta: float = 0.0,
+        init: Optional[Tensor] = None,
+        start_t: Optional[int] = None,
+        generator: Optional[torch.Generator] = None,
+        return_trajectory: bool = False,
+        spacing: Optional[str] = None,
+    ) -> SampleOutput:
+        """Reverse diffusion from noise (or from ``init`` noised to ``start_t``) to a matrix.
+
+        Args:
+            cond: the condition.
+            num_steps: number of denoise steps S >= 1.
+            eta: 0 = deterministic DDIM, 1 = ancestral DDPM.
+            init: warm start matrix (B, M, N) in [0, 1], e.g. the host's own coarse matrix;
+                ``cond.prior`` is not used implicitly.
+            start_t: the timestep the warm start is noised to (default ``config.warm_start_t``);
+                without ``init`` it sets where pure-noise sampling starts (default T - 1).
+            generator: random generator for the initial noise and, with eta > 0, the steps.
+            return_trajectory: keep the E0 estimate of every step.
+            spacing: timestep spacing, default ``config.spacing``.
+
+        Returns:
+            SampleOutput(matrix (B, M, N), timesteps (S,), trajectory or None). Runs without
+            autograd. M = 0 or N = 0 gives an empty matrix.
+        """
+        B, M, N = cond.shape
+        if init is not None:
+            check_tensor("init", init, (B, M, N), floating=True, finite=True)
+            if start_t is None:
+                start_t = self.config.warm_start_t
+        sampler = DDIMSampler(self.schedule)
+        timesteps = sampler.set_timesteps(
+            num_steps, spacing=spacing or self.config.spacing, start_t=start_t
+        )
+        if M == 0 or N == 0:
+            empty = cond.feats0.new_zeros(B, M, N)
+            return SampleOutput(empty, timesteps, [] if return_trajectory else None)
+        device, dtype = cond.device, cond.dtype
+        if init is None:
+            x = sample_noise(
+                (B, M, N), self.config.noise, generator=generator, device=device, dtype=dtype,
+                rigid_eta=self.config.rigid_eta,
+            )  # fmt: skip
+        else:
+            t0 = timesteps[:1].to(device).expand(B)
+            x = q_sample(
+                init.to(dtype).masked_fill(~cond.pair_mask, 0.0), t0, self.config.noise,
+                schedule=self.schedule, generator=generator, rigid_eta=self.config.rigid_eta,
+            ).x_t  # fmt: skip
+        trajectory = [] if return_trajectory else None
+        for index in range(len(timesteps)):
+            t = timesteps[index : index + 1].to(device).expand(B)
+            estimate = self(x, t, cond).matrix
+            x = sampler.step(estimate, index, x, eta=eta, generator=generator).prev_sample
+            if trajectory is not None:
+                trajectory.append(estimate)
+        return SampleOutput(estimate, timesteps, trajectory)
+
+    def _check_timesteps(self, t: Tensor, batch: int, device: torch.device) -> None:
+        check_tensor("t", t, (batch,), dtype=torch.int64)
+        if t.device != device:
+            raise ValueError(f"t: expected device {device}, got {t.device}")
+        T = self.config.num_timesteps
+        if t.numel() and (int(t.min()) < 0 or int(t.max()) >= T):
+            raise ValueError(f"t: timesteps must lie in [0, {T}), got [{int(t.min())}, {int(t.max())}]")
+
+
+def create_denoiser(
+    name: str, config: Optional[DenoiserConfig] = None, **overrides: Any
+) -> MatchingMatrixDenoiser:
+    """Build a registered denoiser by name, e.g. ``create_denoiser("generic", d_model=32)``.
+
+    Unknown option names raise a ``ValueError`` that suggests the closest known one.
+    """
+    cls = DENOISERS.get(name)
+    return cls(config, **overrides)
