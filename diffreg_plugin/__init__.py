@@ -1,1 +1,88 @@
-"""diffreg_plugin: Diff-Reg denoising heads for existing coarse matchers."""
+"""diffreg_plugin: Diff-Reg denoising heads (diffusion over matching matrices) for matchers.
+
+The public API is re-exported here; see README.md for a tour and docs/ARCHITECTURE.md for the map.
+Importing the package loads torch only: no optional package (open3d, ...), nothing from the
+network.
+"""
+
+from .api import (
+    DenoiseOutput,
+    DenoiserConfig,
+    LossOutput,
+    MatchingCondition,
+    MatchingMatrixDenoiser,
+    SampleOutput,
+    Tokens,
+    create_denoiser,
+)
+from .diffusion import DDIMSampler, NoiseSchedule, q_sample, sample_noise
+from .geometry import (
+    Matches,
+    ProcrustesResult,
+    apply_transform,
+    extract_matches,
+    weighted_procrustes,
+)
+from .losses import focal_loss, nll_loss
+from .projections import dual_softmax, sinkhorn, softmax
+from .registry import (
+    ADAPTERS,
+    DENOISERS,
+    EMBEDDINGS,
+    LOSSES,
+    PROJECTIONS,
+    PluginError,
+    Registry,
+    list_plugins,
+)
+from .wrap import (
+    WrapState,
+    add_diffusion_loss,
+    get_state,
+    is_wrapped,
+    pop_diffusion_loss,
+    unwrap,
+    wrap,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ADAPTERS",
+    "DDIMSampler",
+    "DENOISERS",
+    "DenoiseOutput",
+    "DenoiserConfig",
+    "EMBEDDINGS",
+    "LOSSES",
+    "LossOutput",
+    "Matches",
+    "MatchingCondition",
+    "MatchingMatrixDenoiser",
+    "NoiseSchedule",
+    "PROJECTIONS",
+    "PluginError",
+    "ProcrustesResult",
+    "Registry",
+    "SampleOutput",
+    "Tokens",
+    "WrapState",
+    "add_diffusion_loss",
+    "apply_transform",
+    "create_denoiser",
+    "dual_softmax",
+    "extract_matches",
+    "focal_loss",
+    "get_state",
+    "is_wrapped",
+    "list_plugins",
+    "nll_loss",
+    "pop_diffusion_loss",
+    "q_sample",
+    "sample_noise",
+    "sinkhorn",
+    "softmax",
+    "unwrap",
+    "weighted_procrustes",
+    "wrap",
+]

@@ -2,8 +2,9 @@
 
 Tensor conventions (used by every module of the library):
 
-- Matching matrices are ``(B, M, N)``: rows are side 0 (the source: image 0, the source cloud, or the
-  point cloud in 2D-3D), columns are side 1. Dustbin rows/columns exist only inside projections.
+- Matching matrices are ``(B, M, N)``: rows are side 0 (the source: image 0, the source cloud,
+  or the point cloud in 2D-3D), columns are side 1. Dustbin rows/columns exist only inside
+  projections.
 - Masks ``mask0 (B, M)`` and ``mask1 (B, N)`` are bool, True = valid. Every matrix the library
   returns is exactly 0 at invalid entries; a padded item gives the same result as the item alone.
 - Timesteps ``t (B,)`` are int64, one per item, in ``[0, T)``.
@@ -277,7 +278,9 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         B, M, N = cond.shape
         check_tensor("target", target, (B, M, N))
         if not (target.dtype == torch.bool or target.is_floating_point()):
-            raise ValueError(f"target: expected a bool or float 0/1 matrix, got dtype {target.dtype}")
+            raise ValueError(
+                f"target: expected a bool or float 0/1 matrix, got dtype {target.dtype}"
+            )
         x0 = target.to(cond.dtype).masked_fill(~cond.pair_mask, 0.0)
         if t is None:
             t = torch.randint(
@@ -285,7 +288,9 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
                 device=generator.device if generator is not None else cond.device,
             ).to(cond.device)  # fmt: skip
         if M == 0 or N == 0:
-            zero = sum((p.sum() * 0.0 for p in self.parameters()), torch.zeros((), device=x0.device))
+            zero = sum(
+                (p.sum() * 0.0 for p in self.parameters()), torch.zeros((), device=x0.device)
+            )
             return LossOutput(zero, x0, t)
         x_t = q_sample(
             x0, t, self.config.noise, schedule=self.schedule, generator=generator,
@@ -327,7 +332,9 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
                 without ``init`` it sets where pure-noise sampling starts (default T - 1).
             generator: random generator for the initial noise and, with eta > 0, the steps.
             return_trajectory: keep the E0 estimate of every step.
-            spacing: timestep spacing, default ``config.spacing``.
+            spacing: timestep spacing, default ``config.spacing``. With "diffreg" (the official
+                code's timesteps) the result is still the last step's E0 estimate; the official
+                code instead re-projects the sample at t = 0.
 
         Returns:
             SampleOutput(matrix (B, M, N), timesteps (S,), trajectory or None). Runs without
@@ -372,7 +379,9 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
             raise ValueError(f"t: expected device {device}, got {t.device}")
         T = self.config.num_timesteps
         if t.numel() and (int(t.min()) < 0 or int(t.max()) >= T):
-            raise ValueError(f"t: timesteps must lie in [0, {T}), got [{int(t.min())}, {int(t.max())}]")
+            raise ValueError(
+                f"t: timesteps must lie in [0, {T}), got [{int(t.min())}, {int(t.max())}]"
+            )
 
 
 def create_denoiser(

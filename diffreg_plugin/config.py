@@ -29,7 +29,8 @@ class Config:
                 close = difflib.get_close_matches(key, known, n=1)
                 hint = f"; did you mean {close[0]!r}?" if close else ""
                 raise ValueError(
-                    f"{cls.__name__}: unknown option {key!r}{hint} Known options: {', '.join(known)}"
+                    f"{cls.__name__}: unknown option {key!r}{hint} "
+                    f"Known options: {', '.join(known)}"
                 )
 
     @classmethod

@@ -1,0 +1,236 @@
+"""The ``diffreg`` command line: list plug-ins, run the operator benchmark and the demo.
+
+``diffreg plugins`` lists every registry's names with the distribution providing each;
+``diffreg bench-ops`` and ``diffreg demo`` hand their parsed options to
+``diffreg_plugin.bench.ops.main`` and ``diffreg_plugin.bench.demo.main``. Heavy modules (torch,
+the built-ins) are imported inside the subcommands, so ``diffreg --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+from pathlib import Path
+from typing import Any, Callable, Optional, Sequence, TextIO
+
+PROG = "diffreg"
+DIST = "diffreg-plugin"
+
+# Exit status of a command that failed for a reason the user can act on (a broken plug-in, a
+# missing optional part); argparse uses the same code for usage errors.
+EXIT_ERROR = 2
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Run the ``diffreg`` command line.
+
+    Args:
+        argv: the arguments without the program name; None reads ``sys.argv[1:]``.
+
+    Returns:
+        The exit status: 0 on success, 2 on a usage error, a broken plug-in or a missing part.
+        Usage errors, ``--help`` and ``--version`` return their status instead of raising
+        ``SystemExit``, so the function can be called from Python.
+    """
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, usage errors
+        return _exit_code(exc.code)
+    from .registry import PluginError  # light: no torch, no entry-point listing
+
+    try:
+        return _exit_code(args.handler(args))
+    except PluginError as exc:
+        _error(str(exc))
+        return EXIT_ERROR
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``diffreg`` (subcommands ``plugins``, ``bench-ops``, ``demo``)."""
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description="Diff-Reg denoising heads over matching matrices for existing matchers.",
+    )
+    parser.add_argument("--version", action="version", version=f"{PROG} {_version()}")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    plugins = commands.add_parser(
+        "plugins",
+        help="list registered projections, embeddings, denoisers, adapters and losses",
+        description="List every registry's names with the distribution providing each. "
+        "Third-party plug-ins are listed without being imported.",
+    )
+    plugins.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    plugins.add_argument(
+        "--check",
+        action="store_true",
+        help="also import every third-party plug-in and report the ones that fail to load",
+    )
+    plugins.set_defaults(handler=_cmd_plugins)
+
+    bench = commands.add_parser(
+        "bench-ops",
+        help="benchmark the operators (projections, embeddings, attention)",
+        description="Benchmark the operators and write the results as JSON.",
+    )
+    bench.add_argument("--quick", action="store_true", help="small sizes, for a smoke test")
+    bench.add_argument(
+        "--repeats",
+        type=_positive_int,
+        default=5,
+        metavar="N",
+        help="timed repetitions per case (default: 5)",
+    )
+    bench.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/bench_ops.json"),
+        metavar="PATH",
+        help="JSON result file (default: results/bench_ops.json)",
+    )
+    bench.set_defaults(handler=_cmd_bench_ops)
+
+    demo = commands.add_parser(
+        "demo",
+        help="run the end-to-end demo",
+        description="Run the end-to-end demo and write its outputs to a folder.",
+    )
+    demo.add_argument("--quick", action="store_true", help="small sizes, for a smoke test")
+    demo.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    demo.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results"),
+        metavar="DIR",
+        help="output folder (default: results/)",
+    )
+    demo.set_defaults(handler=_cmd_demo)
+    return parser
+
+
+# ----- subcommands -----------------------------------------------------------------------------
+def _cmd_plugins(args: argparse.Namespace) -> int:
+    from .registry import REGISTRIES, PluginError
+
+    listing: dict[str, dict[str, str]] = {}
+    problems: dict[str, str] = {}  # registry -> why its names are missing
+    broken: dict[str, dict[str, str]] = {}  # registry -> name -> why it fails to load
+    for kind, registry in REGISTRIES.items():
+        try:
+            listing[kind] = registry.providers()
+        except Exception as exc:  # a built-in module failing to import; the others still list
+            problems[kind] = f"{type(exc).__name__}: {exc}"
+            continue
+        if args.check:
+            for name in listing[kind]:
+                try:
+                    registry.get(name)
+                except PluginError as exc:
+                    broken.setdefault(kind, {})[name] = _one_line(str(exc))
+
+    if args.json:
+        json.dump(listing, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+    else:
+        _print_table(listing, problems, broken, REGISTRIES, sys.stdout)
+    for kind, why in problems.items():
+        _error(f"cannot list {kind}: {why}")
+    for names in broken.values():
+        for why in names.values():
+            _error(why)
+    return EXIT_ERROR if problems or broken else 0
+
+
+def _cmd_bench_ops(args: argparse.Namespace) -> Any:
+    run = _lazy_main("diffreg_plugin.bench.ops", "bench-ops")
+    return EXIT_ERROR if run is None else run(args)
+
+
+def _cmd_demo(args: argparse.Namespace) -> Any:
+    run = _lazy_main("diffreg_plugin.bench.demo", "demo")
+    return EXIT_ERROR if run is None else run(args)
+
+
+# ----- helpers ---------------------------------------------------------------------------------
+def _print_table(
+    listing: dict[str, dict[str, str]],
+    problems: dict[str, str],
+    broken: dict[str, dict[str, str]],
+    registries: dict[str, Any],
+    out: TextIO,
+) -> None:
+    """Print one block per registry: a heading, then ``name  distribution`` rows."""
+    names = [name for providers in listing.values() for name in providers]
+    width = max([len("NAME"), *map(len, names)])
+    first = True
+    for kind, registry in registries.items():
+        if not first:
+            out.write("\n")
+        first = False
+        providers = listing.get(kind, {})
+        out.write(f"{kind} ({len(providers)}; entry-point group {registry.group})\n")
+        if kind in problems:
+            out.write(f"  error: {_one_line(problems[kind])}\n")
+            continue
+        if not providers:
+            out.write("  (none)\n")
+            continue
+        out.write(f"  {'NAME':<{width}}  DISTRIBUTION\n")
+        for name, dist in providers.items():
+            status = "  (fails to load)" if name in broken.get(kind, {}) else ""
+            out.write(f"  {name:<{width}}  {dist}{status}\n")
+
+
+def _lazy_main(module: str, command: str) -> Optional[Callable[[argparse.Namespace], Any]]:
+    """``module.main``, imported now; None (after an error message) if the module is absent."""
+    try:
+        return importlib.import_module(module).main
+    except ModuleNotFoundError as exc:
+        if exc.name != module:  # a missing dependency of the module is a real error
+            raise
+        _error(f"{command} is not available in this installation ({module} is missing)")
+        return None
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _version() -> str:
+    from importlib import metadata
+
+    try:
+        return metadata.version(DIST)
+    except metadata.PackageNotFoundError:  # running from a source tree that is not installed
+        return "unknown"
+
+
+def _exit_code(code: Any) -> int:
+    """Map a handler's result or ``SystemExit.code`` to an exit status (None -> 0)."""
+    if code is None:
+        return 0
+    if isinstance(code, int):
+        return code
+    print(code, file=sys.stderr)  # SystemExit("message") convention
+    return 1
+
+
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
+
+
+def _error(message: str) -> None:
+    print(f"{PROG}: error: {_one_line(message)}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,258 @@
+"""Geometry: match extraction from matching matrices, weighted Procrustes, rigid transforms.
+
+Conventions (see ``api.py``): matching matrices ``(B, M, N)``, masks bool with True = valid.
+Rigid transforms map side 0 onto side 1: ``tgt ~= src @ R.T + t`` with ``R (B, D, D)``,
+``t (B, D)``, D in {2, 3}.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import numbers
+from typing import ContextManager, NamedTuple, Optional
+
+import torch
+from torch import Tensor
+
+from ._checks import check_mask, check_same_device, check_tensor
+
+__all__ = [
+    "Matches",
+    "extract_matches",
+    "ProcrustesResult",
+    "weighted_procrustes",
+    "apply_transform",
+]
+
+
+def _autocast_off(device: torch.device) -> ContextManager:
+    """Disable autocast for ``device``'s type (a no-op context where autocast does not exist)."""
+    try:
+        return torch.autocast(device_type=device.type, enabled=False)
+    except RuntimeError:  # device types without autocast support (e.g. meta)
+        return contextlib.nullcontext()
+
+
+# ----- matches ------------------------------------------------------------------------------------
+class Matches(NamedTuple):
+    """Sparse matches of a batch of matching matrices.
+
+    b: (K,) int64 item index. i: (K,) int64 row (side 0) index. j: (K,) int64 column (side 1)
+    index. score: (K,) the matrix entry, same dtype as the matrix (keeps its autograd graph).
+    Sorted by item, then by score descending, ties in row-major (i, j) order.
+    """
+
+    b: Tensor
+    i: Tensor
+    j: Tensor
+    score: Tensor
+
+
+def extract_matches(
+    matrix: Tensor,
+    mask0: Optional[Tensor] = None,
+    mask1: Optional[Tensor] = None,
+    threshold: float = 0.2,
+    mutual: bool = True,
+    topk: Optional[int] = None,
+) -> Matches:
+    """Read matches off a matching matrix.
+
+    An entry is kept when it is valid under both masks, strictly greater than ``threshold`` and,
+    with ``mutual``, equal to the maximum of its row and of its column (over valid entries; tied
+    maxima are all kept, as in Efficient LoFTR). ``topk`` then keeps the ``topk``
+    highest-scoring kept entries of each item (ties broken in row-major order).
+
+    Args:
+        matrix: (B, M, N) matching matrix (e.g. a projection's output), floating, finite.
+        mask0: (B, M) bool, True = valid row; None = all valid.
+        mask1: (B, N) bool, True = valid column; None = all valid.
+        threshold: keep entries strictly above this value.
+        mutual: keep only mutual nearest neighbours (row and column maximum).
+        topk: None, or an int >= 1: at most this many matches per item.
+
+    Returns:
+        Matches(b, i, j, score), each (K,), sorted by (b, score descending); K = 0 (with the
+        right dtypes and device) when nothing passes or the input is empty.
+    """
+    check_tensor("matrix", matrix, (None, None, None), floating=True, finite=True)
+    B, M, N = matrix.shape
+    mask0 = check_mask("mask0", mask0, B, M, matrix.device)
+    mask1 = check_mask("mask1", mask1, B, N, matrix.device)
+    if isinstance(threshold, bool) or not isinstance(threshold, numbers.Real):
+        raise TypeError(f"threshold: expected a float, got {type(threshold).__name__}")
+    if not isinstance(mutual, bool):
+        raise TypeError(f"mutual: expected a bool, got {type(mutual).__name__}")
+    if topk is not None:
+        if isinstance(topk, bool) or not isinstance(topk, numbers.Integral):
+            raise TypeError(f"topk: expected None or an int >= 1, got {type(topk).__name__}")
+        if topk < 1:
+            raise ValueError(f"topk: expected None or an int >= 1, got {topk}")
+    if matrix.numel() == 0:
+        empty = torch.zeros(0, dtype=torch.int64, device=matrix.device)
+        return Matches(empty, empty.clone(), empty.clone(), matrix.new_zeros(0))
+
+    values = matrix.detach()
+    valid = mask0[:, :, None] & mask1[:, None, :]
+    keep = valid & (values > threshold)
+    if mutual:
+        masked = values.masked_fill(~valid, float("-inf"))
+        keep &= masked == masked.amax(dim=2, keepdim=True)
+        keep &= masked == masked.amax(dim=1, keepdim=True)
+    if topk is not None and topk < M * N:
+        flat = values.masked_fill(~keep, float("-inf")).reshape(B, M * N)
+        best = torch.sort(flat, dim=1, descending=True, stable=True).indices[:, :topk]
+        chosen = torch.zeros_like(keep.reshape(B, M * N)).scatter_(1, best, True)
+        keep &= chosen.reshape(B, M, N)
+    b, i, j = keep.nonzero(as_tuple=True)
+    score = matrix[b, i, j]
+    # nonzero() is row-major; two stable sorts give (b, score descending, then i, j).
+    order = torch.sort(score.detach(), descending=True, stable=True).indices
+    order = order[torch.sort(b[order], stable=True).indices]
+    return Matches(b[order], i[order], j[order], score[order])
+
+
+# ----- Procrustes ---------------------------------------------------------------------------------
+class ProcrustesResult(NamedTuple):
+    """R: (B, D, D) rotations (det +1). t: (B, D) translations. degenerate: (B,) bool."""
+
+    R: Tensor
+    t: Tensor
+    degenerate: Tensor
+
+
+def weighted_procrustes(
+    src: Tensor,
+    tgt: Tensor,
+    weights: Optional[Tensor] = None,
+    mask: Optional[Tensor] = None,
+    eps: float = 1e-8,
+) -> ProcrustesResult:
+    """Weighted rigid alignment: the R, t minimising ``sum_k w_k ||R src_k + t - tgt_k||^2``.
+
+    Kabsch/Umeyama without scale: SVD of the weighted cross-covariance ``H = U S V^T``,
+    ``R = V diag(1, .., 1, d) U^T`` with ``d = sign(det(V U^T))``, so ``det(R) = +1`` even when
+    the best orthogonal fit is a reflection. Batched, differentiable, no host synchronisation
+    in the maths (the input validation does one), autocast disabled.
+
+    An item is ``degenerate`` when its rotation is undetermined: total weight <= ``eps``, the
+    cross-covariance (numerically) zero (a single point, all points identical on either side,
+    uncorrelated sides), or for D = 3 of rank 1 (collinear points). Then R = identity and
+    t = the weighted centroid difference (zero when the total weight is 0); values and
+    gradients stay finite. The rank test is relative: ``s_2 <= tol * s_1`` and
+    ``s_1 <= tol * sqrt(tr C_src tr C_tgt)`` with ``tol = 1000 * finfo(dtype).eps``.
+
+    Gradients through the SVD are unstable when H has (nearly) repeated singular values, e.g.
+    perfectly isotropic point sets; this is inherent to differentiating the SVD.
+
+    Args:
+        src: (B, K, D) source points (side 0), floating, finite.
+        tgt: (B, K, D) corresponding target points (side 1), floating, finite.
+        weights: (B, K) non-negative finite weights; None = all ones.
+        mask: (B, K) bool, True = valid correspondence; None = all valid.
+        eps: total weights <= eps count as no weight.
+
+    Returns:
+        ProcrustesResult(R (B, D, D), t (B, D), degenerate (B,) bool), R and t in
+        ``promote_types(dtype, float32)`` (float32 for half inputs).
+    """
+    sizes: dict = {}
+    check_tensor("src", src, ("B", "K", "D"), sizes=sizes, floating=True)
+    check_tensor("tgt", tgt, ("B", "K", "D"), sizes=sizes, floating=True)
+    B, K, D = src.shape
+    if D not in (2, 3):
+        raise ValueError(f"src: expected (B, K, 2) or (B, K, 3), got {tuple(src.shape)}")
+    if weights is not None:
+        check_tensor("weights", weights, (B, K), floating=True)
+    check_same_device(src=src, tgt=tgt, weights=weights, mask=mask)
+    mask = check_mask("mask", mask, B, K, src.device)
+    if isinstance(eps, bool) or not isinstance(eps, numbers.Real) or not eps >= 0:
+        raise ValueError(f"eps: expected a float >= 0, got {eps!r}")
+
+    cdtype = torch.promote_types(torch.promote_types(src.dtype, tgt.dtype), torch.float32)
+    if weights is not None:
+        cdtype = torch.promote_types(cdtype, weights.dtype)
+    device = src.device
+    # One synchronisation for all value checks; which argument failed is sorted out afterwards.
+    checks = [~torch.isfinite(src).all(), ~torch.isfinite(tgt).all()]
+    if weights is not None:
+        checks.append((~torch.isfinite(weights) | (weights < 0)).any())
+    if src.numel() and bool(torch.stack(checks).any()):
+        for name, x in (("src", src), ("tgt", tgt)):
+            if not bool(torch.isfinite(x).all()):
+                raise ValueError(f"{name}: contains NaN or Inf values")
+        raise ValueError("weights: expected finite, non-negative values")
+
+    with _autocast_off(device):
+        eye = torch.eye(D, dtype=cdtype, device=device).expand(B, D, D)
+        if K == 0:
+            return ProcrustesResult(
+                eye.clone(),
+                torch.zeros(B, D, dtype=cdtype, device=device),
+                torch.ones(B, dtype=torch.bool, device=device),
+            )
+        x = src.to(cdtype)
+        y = tgt.to(cdtype)
+        ones = torch.ones((), dtype=cdtype, device=device)
+        w = weights.to(cdtype) if weights is not None else ones.expand(B, K)
+        w = torch.where(mask, w, torch.zeros_like(w))
+        W = w.sum(1)  # (B,)
+        has_weight = W > 0
+        W_safe = torch.where(has_weight, W, ones)
+
+        # Shift both clouds by their heaviest point first (R, t do not depend on the shift, so it
+        # is detached): identical points then centre to exact zeros, and far-away clouds keep
+        # their precision.
+        ref = w.detach().argmax(1)[:, None, None].expand(B, 1, D)
+        x_ref = x.detach().gather(1, ref)  # (B, 1, D)
+        y_ref = y.detach().gather(1, ref)
+        xs, ys = x - x_ref, y - y_ref
+        wn = w / W_safe[:, None]
+        mu_x = (wn[:, :, None] * xs).sum(1, keepdim=True)  # (B, 1, D), shifted frame
+        mu_y = (wn[:, :, None] * ys).sum(1, keepdim=True)
+        xc, yc = xs - mu_x, ys - mu_y
+        H = (xc * wn[:, :, None]).transpose(1, 2) @ yc  # (B, D, D) weighted cross-covariance
+
+        tol = 1000.0 * torch.finfo(cdtype).eps
+        with torch.no_grad():
+            s = torch.linalg.svdvals(H)  # descending
+            var_x = (wn * (xc * xc).sum(2)).sum(1)
+            var_y = (wn * (yc * yc).sum(2)).sum(1)
+            degenerate = (W <= eps) | (s[:, 0] <= tol * torch.sqrt(var_x * var_y))
+            if D == 3:
+                degenerate |= s[:, 1] <= tol * s[:, 0]
+        # Distinct singular values for the stand-in keep the SVD backward finite there.
+        guard = torch.diag(torch.arange(D, 0, -1, dtype=cdtype, device=device)).expand(B, D, D)
+        H = torch.where(degenerate[:, None, None], guard, H)
+        U, _, Vh = torch.linalg.svd(H)
+        V = Vh.transpose(1, 2)
+        sign = torch.where(torch.linalg.det(V @ U.transpose(1, 2)) < 0, -ones, ones)
+        fix = torch.ones(B, D, dtype=cdtype, device=device)
+        fix = torch.cat([fix[:, :-1], sign[:, None]], 1)
+        R = (V * fix[:, None, :]) @ U.transpose(1, 2)
+        R = torch.where(degenerate[:, None, None], eye, R)
+        centre_x = (x_ref + mu_x).squeeze(1)  # (B, D), original frame
+        centre_y = (y_ref + mu_y).squeeze(1)
+        t = centre_y - (R @ centre_x[:, :, None]).squeeze(2)
+        t = torch.where(has_weight[:, None], t, torch.zeros_like(t))
+    return ProcrustesResult(R, t, degenerate)
+
+
+def apply_transform(points: Tensor, R: Tensor, t: Tensor) -> Tensor:
+    """Apply rigid transforms: ``points @ R^T + t``.
+
+    Args:
+        points: (B, K, D) points, D in {2, 3}.
+        R: (B, D, D) rotations.
+        t: (B, D) translations.
+
+    Returns:
+        (B, K, D) transformed points, in the promoted dtype of the inputs.
+    """
+    sizes: dict = {}
+    check_tensor("points", points, ("B", None, "D"), sizes=sizes, floating=True)
+    check_tensor("R", R, ("B", "D", "D"), sizes=sizes, floating=True)
+    check_tensor("t", t, ("B", "D"), sizes=sizes, floating=True)
+    check_same_device(points=points, R=R, t=t)
+    dtype = torch.promote_types(torch.promote_types(points.dtype, R.dtype), t.dtype)
+    return points.to(dtype) @ R.to(dtype).transpose(1, 2) + t.to(dtype)[:, None, :]
