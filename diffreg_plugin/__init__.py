@@ -5,6 +5,7 @@ Importing the package loads torch only: no optional package (open3d, ...), nothi
 network.
 """
 
+from . import metrics
 from .api import (
     DenoiseOutput,
     DenoiserConfig,
@@ -76,6 +77,7 @@ __all__ = [
     "get_state",
     "is_wrapped",
     "list_plugins",
+    "metrics",
     "nll_loss",
     "pop_diffusion_loss",
     "q_sample",
