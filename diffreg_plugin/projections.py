@@ -56,19 +56,7 @@ def _check_inputs(
     )
 
 
-def _masked_logsumexp(x: Tensor, dim: int) -> Tensor:
-    """logsumexp over ``dim`` where -inf marks excluded entries; an all-excluded slice gives 0.
-
-    ``torch.logsumexp`` returns -inf there and its backward produces NaN; here the stabilising
-    maximum is detached and replaced by 0 on empty slices, and log's argument is guarded, so the
-    value and the gradient stay finite.
-    """
-    peak = x.detach().amax(dim, keepdim=True)
-    peak = torch.where(torch.isfinite(peak), peak, torch.zeros_like(peak))
-    total = torch.exp(x - peak).sum(dim, keepdim=True)
-    nonempty = total > 0
-    out = peak + torch.log(torch.where(nonempty, total, torch.ones_like(total)))
-    return torch.where(nonempty, out, torch.zeros_like(out)).squeeze(dim)
+_EXCLUDED = -1e30  # stands for -inf in Sinkhorn's log domain (see sinkhorn)
 
 
 def _masked_softmax(x: Tensor, valid: Tensor, dim: int) -> Tensor:
@@ -184,15 +172,17 @@ def sinkhorn(
             top = torch.cat([x, d.expand(B, M, 1)], 2)
             Z = torch.cat([top, d.expand(B, 1, N + 1)], 1)
             log_scale = log_total[:, None, None]
+        # Invalid entries hold a huge finite negative instead of -inf: torch.logsumexp (fused,
+        # several times faster than a masked one) then stays finite in value and gradient on
+        # empty slices, and exp() of such an entry is exactly 0. Potentials of invalid rows and
+        # columns are pinned to 0 so they never add to the valid ones.
+        Z = Z.masked_fill(~(rows[:, :, None] & cols[:, None, :]), _EXCLUDED)
         zero = torch.zeros((), dtype=cdtype, device=x.device)
-        log_mu = torch.where(rows, log_mu, zero)  # placeholders for empty rows: any finite value
-        log_nu = torch.where(cols, log_nu, zero)
-        Z = Z.masked_fill(~(rows[:, :, None] & cols[:, None, :]), float("-inf"))
         u = torch.zeros(rows.shape, dtype=cdtype, device=x.device)
         v = torch.zeros(cols.shape, dtype=cdtype, device=x.device)
         for _ in range(iters):
-            v = log_nu - _masked_logsumexp(Z + u[:, :, None], dim=1)
-            u = log_mu - _masked_logsumexp(Z + v[:, None, :], dim=2)
+            v = torch.where(cols, log_nu - torch.logsumexp(Z + u[:, :, None], dim=1), zero)
+            u = torch.where(rows, log_mu - torch.logsumexp(Z + v[:, None, :], dim=2), zero)
         log_p = Z + u[:, :, None] + v[:, None, :]
         if log_scale is None:
             return torch.exp(log_p)
