@@ -275,7 +275,11 @@ def _same_definition(old: Any, new: Any) -> bool:
 
 
 PROJECTIONS = Registry("projection", "diffreg_plugin.projections", ("diffreg_plugin.projections",))
-EMBEDDINGS = Registry("embedding", "diffreg_plugin.embeddings", ("diffreg_plugin.embeddings",))
+EMBEDDINGS = Registry(
+    "embedding",
+    "diffreg_plugin.embeddings",
+    ("diffreg_plugin.embeddings", "diffreg_plugin.embeddings3d"),
+)
 DENOISERS = Registry("denoiser", "diffreg_plugin.denoisers", ("diffreg_plugin.denoisers",))
 ADAPTERS = Registry("adapter", "diffreg_plugin.adapters", ("diffreg_plugin.adapters",))
 LOSSES = Registry("loss", "diffreg_plugin.losses", ("diffreg_plugin.losses",))

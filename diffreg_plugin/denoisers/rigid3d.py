@@ -1,0 +1,160 @@
+"""3D point cloud heads (Lepard-style hosts): ``rigid3d`` and ``deformable3d``.
+
+embed: LayerNorm + Linear of each side's superpoint features, then the registered match-to-warp
+embedding (``procrustes_rotary`` / ``flow_rotary``), which adds Lepard's rotary codes of the
+warped source and of the target points. transformer: ``n_layers`` alternating self/cross layers
+with the rotary codes on queries and keys of every layer; in a cross layer a source query (at its
+warped position) meets target keys (at their own positions), so the scores see the offsets
+across the warp. logits: ``<W0 f0, W1 f1> / sqrt(d)`` with separate projections (optionally with
+the rotary codes applied, as Lepard's matching head does). project: Sinkhorn with a learnable
+dustbin (3D pairs overlap partially).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import math
+from typing import Any, Optional
+
+from torch import Tensor, nn
+
+from .. import embeddings3d as _embeddings3d  # noqa: F401  (registers the 3D embeddings)
+from ..api import DenoiserConfig, MatchingCondition, MatchingMatrixDenoiser, Tokens
+from ..attention import InterleavedTransformer, TimestepEmbedding, apply_rotary
+from ..registry import DENOISERS, EMBEDDINGS
+
+__all__ = ["Rigid3DConfig", "Deformable3DConfig", "Rigid3DDenoiser", "Deformable3DDenoiser"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Rigid3DConfig(DenoiserConfig):
+    """Options of the ``rigid3d`` head (the shared ones are documented on ``DenoiserConfig``).
+
+    feat_dim: width C of the host's superpoint features ``cond.feats0`` / ``cond.feats1``.
+    voxel_size: rotary voxel size in the units of ``cond.pos0`` / ``pos1`` (Lepard: 0.08 m on
+        3DMatch, 0.04 m on 4DMatch); handed to the embedding unless ``embedding_options`` sets it.
+    rotary_logits: apply the rotary codes to the projected features before the logits' dot
+        product (Lepard's and the official code's matching head); off = plain ``<W0 f0, W1 f1>``.
+
+    Defaults: d_model 96 (divisible by 6 for the 3 rotary axes and by 4 heads with an even head
+    width), 6 layers (the official denoiser: self/cross x 3), rigid noise, Sinkhorn with 10
+    iterations and a learnable dustbin (initial score 1.0, as the official code), no timestep
+    embedding (the official code has none; a feasibility run found it harmful).
+    """
+
+    d_model: int = 96
+    n_layers: int = 6
+    n_heads: int = 4
+    noise: str = "rigid"
+    embedding: str = "procrustes_rotary"
+    projection: str = "sinkhorn"
+    sinkhorn_iters: int = 10
+    dustbin: bool = True
+    feat_dim: int = 96
+    voxel_size: float = 0.08
+    rotary_logits: bool = False
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.d_model % 6:
+            raise ValueError(f"d_model={self.d_model} must be divisible by 6 (3D rotary codes)")
+        if (self.d_model // self.n_heads) % 2:
+            raise ValueError(
+                f"d_model / n_heads = {self.d_model // self.n_heads} must be even: a rotary pair "
+                "must not straddle two heads"
+            )
+        if not self.voxel_size > 0:
+            raise ValueError(f"voxel_size must be > 0, got {self.voxel_size}")
+        if self.feat_dim < 1:
+            raise ValueError(f"feat_dim must be >= 1, got {self.feat_dim}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Deformable3DConfig(Rigid3DConfig):
+    """Options of the ``deformable3d`` head: Gaussian noise, per-point soft flow warp.
+
+    voxel_size defaults to 0.04 (Lepard's and Diff-Reg's 4DMatch value, metres).
+    """
+
+    noise: str = "gaussian"
+    embedding: str = "flow_rotary"
+    voxel_size: float = 0.04
+
+
+def _accepts(cls: Any, name: str) -> bool:
+    """Whether ``cls(d_model, **options)`` takes the keyword ``name``."""
+    try:
+        params = inspect.signature(cls).parameters.values()
+    except (TypeError, ValueError):
+        return False
+    return any(p.name == name or p.kind is inspect.Parameter.VAR_KEYWORD for p in params)
+
+
+@DENOISERS.register("rigid3d")
+class Rigid3DDenoiser(MatchingMatrixDenoiser):
+    """Diff-Reg's 3D head for rigid registration (3DMatch-style hosts such as Lepard).
+
+    Needs ``cond.pos0`` (B, M, 3) and ``cond.pos1`` (B, N, 3) (with the built-in embeddings) and
+    features of width ``feat_dim`` on both sides. See the module docstring for the stages.
+    """
+
+    config_class = Rigid3DConfig
+
+    def __init__(self, config: Optional[Rigid3DConfig] = None, **overrides: Any) -> None:
+        super().__init__(config, **overrides)
+        cfg = self.config
+        d = cfg.d_model
+        self.input0 = nn.Sequential(nn.LayerNorm(cfg.feat_dim), nn.Linear(cfg.feat_dim, d))
+        self.input1 = nn.Sequential(nn.LayerNorm(cfg.feat_dim), nn.Linear(cfg.feat_dim, d))
+        embedding_cls = EMBEDDINGS.get(cfg.embedding)
+        options = dict(cfg.embedding_options)
+        if _accepts(embedding_cls, "voxel_size"):
+            options.setdefault("voxel_size", cfg.voxel_size)
+        self.warp = embedding_cls(d, **options)
+        self.time = TimestepEmbedding(d) if cfg.timestep_embedding else None
+        self.attention = InterleavedTransformer(d, cfg.n_heads, cfg.n_layers)
+        # Bias-free: a bias only adds row/column constants, which Sinkhorn cancels.
+        self.out0 = nn.Linear(d, d, bias=False)
+        self.out1 = nn.Linear(d, d, bias=False)
+
+    def embed(self, p_t: Tensor, t: Tensor, cond: MatchingCondition) -> Tokens:
+        """Feature tokens plus the warp embedding of ``p_t`` (B, M, N) (and of ``t`` (B,))."""
+        for name, feats in (("feats0", cond.feats0), ("feats1", cond.feats1)):
+            if feats.shape[-1] != self.config.feat_dim:
+                raise ValueError(
+                    f"{name}: expected {self.config.feat_dim} channels (config feat_dim), "
+                    f"got shape {tuple(feats.shape)}"
+                )
+        tokens = Tokens(self.input0(cond.feats0), self.input1(cond.feats1))
+        if self.time is not None:
+            emb = self.time(t)[:, None]
+            tokens = Tokens(tokens.tok0 + emb, tokens.tok1 + emb)
+        return self.warp(p_t, cond, tokens)
+
+    def transformer(self, tokens: Tokens, cond: MatchingCondition) -> Tokens:
+        """Interleaved self/cross attention with the rotary codes on every layer's q and k."""
+        tok0, tok1 = self.attention(
+            tokens.tok0, tokens.tok1, cond.mask0, cond.mask1, tokens.pe0, tokens.pe1
+        )
+        return Tokens(tok0, tok1, tokens.pe0, tokens.pe1)
+
+    def logits(self, tokens: Tokens, cond: MatchingCondition) -> Tensor:
+        """``<W0 f0, W1 f1> / sqrt(d)``, (B, M, N)."""
+        f0, f1 = self.out0(tokens.tok0), self.out1(tokens.tok1)
+        if self.config.rotary_logits and tokens.pe0 is not None and tokens.pe1 is not None:
+            # One "head" spanning all channels: apply_rotary expects (B, H, L, dh).
+            f0 = apply_rotary(f0[:, None], tokens.pe0)[:, 0]
+            f1 = apply_rotary(f1[:, None], tokens.pe1)[:, 0]
+        return (f0 @ f1.transpose(1, 2)) / math.sqrt(self.config.d_model)
+
+
+@DENOISERS.register("deformable3d")
+class Deformable3DDenoiser(Rigid3DDenoiser):
+    """Diff-Reg's 3D head for deformable registration (4DMatch-style hosts).
+
+    The same network as ``rigid3d`` with ``Deformable3DConfig``: Gaussian noise and the
+    ``flow_rotary`` warp (every source point moves to its own expected partner).
+    """
+
+    config_class = Deformable3DConfig

@@ -1,0 +1,236 @@
+"""Match-to-warp embeddings for 3D point clouds: warp the source by the noisy matrix, encode it.
+
+Both embeddings read the projected noisy matrix ``p_t (B, M, N)``, move the source superpoints
+``cond.pos0`` to where ``p_t`` says they belong, and return Lepard-style rotary codes
+(:func:`~diffreg_plugin.positional.rotary_3d`) of the warped source points (``pe0``) and of the
+target points (``pe1``). In the attention layers a cross-attention score between source i and
+target j then depends on ``warped_i - pos1_j``: a correct warp puts partners at zero offset.
+
+- ``procrustes_rotary`` (rigid): one soft-Procrustes motion per item.
+- ``flow_rotary`` (deformable): every source point moves to its own expected partner.
+
+Positions are in the host's units (metres for Lepard-style hosts); ``voxel_size`` is in the same
+units. Lepard and the official Diff-Reg code use 0.08 m on 3DMatch and 0.04 m on 4DMatch (their
+coarse ground-truth match radii are 0.06 m and 0.024 m); scale ``voxel_size`` with the host's
+superpoint spacing when the units or the resolution differ.
+
+The warp is computed without autograd (detached), as in the official code: ``p_t`` is the
+projection of a noisy input, so no parameter sits upstream of it, and the SVD's backward is
+unstable for near-degenerate clouds.
+"""
+
+from __future__ import annotations
+
+import numbers
+from typing import NamedTuple, Optional
+
+import torch
+from torch import Tensor, nn
+
+from .api import MatchingCondition, Tokens
+from .geometry import apply_transform, weighted_procrustes
+from .positional import rotary_3d
+from .registry import EMBEDDINGS
+
+__all__ = ["Warp", "ProcrustesRotaryEmbedding", "FlowRotaryEmbedding", "soft_targets"]
+
+
+class Warp(NamedTuple):
+    """The warp implied by a matrix.
+
+    warped0: the moved source points, (B, M, 3).
+    mass0: row mass of ``p_t``, (B, M). mass1: column mass, (B, N).
+    R: (B, 3, 3) and t: (B, 3): the rigid motion (identity for flow warps and degenerate items).
+    degenerate: (B,) bool, True where the rigid fit fell back to identity (all False for flow).
+    """
+
+    warped0: Tensor
+    mass0: Tensor
+    mass1: Tensor
+    R: Tensor
+    t: Tensor
+    degenerate: Tensor
+
+
+def soft_targets(p: Tensor, pos1: Tensor) -> tuple[Tensor, Tensor]:
+    """Expected partner position of each row and the row's mass.
+
+    Args:
+        p: non-negative matrix, (B, M, N).
+        pos1: target points, (B, N, D).
+
+    Returns:
+        (B, M, D) ``(p @ pos1) / mass`` (0 for rows without mass) and the row mass (B, M).
+    """
+    mass = p.sum(dim=-1)
+    # Exact division where there is mass (a permutation row gives its partner exactly).
+    safe = torch.where(mass > 0, mass, torch.ones_like(mass))
+    target = (p @ pos1) / safe[..., None]
+    return torch.where((mass > 0)[..., None], target, torch.zeros_like(target)), mass
+
+
+def _check_positions(name: str, cond: MatchingCondition) -> tuple[Tensor, Tensor]:
+    if cond.pos0 is None or cond.pos1 is None:
+        missing = " and ".join(n for n in ("pos0", "pos1") if getattr(cond, n) is None)
+        raise ValueError(
+            f"{name} needs 3D superpoint positions: cond.{missing} missing "
+            "(pass MatchingCondition(..., pos0=(B, M, 3), pos1=(B, N, 3)))"
+        )
+    for side in ("pos0", "pos1"):
+        pos = getattr(cond, side)
+        if pos.shape[-1] != 3:
+            raise ValueError(f"{name}: cond.{side} must be (B, L, 3), got {tuple(pos.shape)}")
+    return cond.pos0, cond.pos1
+
+
+def _compute_dtype(*tensors: Tensor) -> torch.dtype:
+    """The promoted dtype of ``tensors``, at least float32 (SVD and soft targets need it)."""
+    dtype = torch.float32
+    for x in tensors:
+        dtype = torch.promote_types(dtype, x.dtype)
+    return dtype
+
+
+def _check_voxel_size(voxel_size: object) -> float:
+    if isinstance(voxel_size, bool) or not isinstance(voxel_size, numbers.Real):
+        raise TypeError(f"voxel_size: expected a float > 0, got {type(voxel_size).__name__}")
+    if not voxel_size > 0:
+        raise ValueError(f"voxel_size: expected a float > 0, got {voxel_size}")
+    return float(voxel_size)
+
+
+class _RotaryWarpEmbedding(nn.Module):
+    """Shared part: rotary codes of (warped source, target), optional mass embedding."""
+
+    def __init__(self, d_model: int, voxel_size: float = 0.08, mass_embedding: bool = True) -> None:
+        super().__init__()
+        if d_model % 6:
+            raise ValueError(
+                f"{type(self).__name__}: d_model={d_model} must be divisible by 6 (3D rotary codes)"
+            )
+        self.d_model = d_model
+        self.voxel_size = _check_voxel_size(voxel_size)
+        # The matchability a row's mass expresses (with a dustbin: 1 - P(unmatched)); one
+        # Linear(1, d) per side keeps every parameter used in every step.
+        self.mass0 = nn.Linear(1, d_model) if mass_embedding else None
+        self.mass1 = nn.Linear(1, d_model) if mass_embedding else None
+
+    def warp(self, p_t: Tensor, cond: MatchingCondition) -> Warp:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def forward(self, p_t: Tensor, cond: MatchingCondition, tokens: Tokens) -> Tokens:
+        """Add the rotary codes of the warp implied by ``p_t``.
+
+        Args:
+            p_t: projected noisy matrix, (B, M, N), exactly 0 at invalid entries.
+            cond: the condition; needs ``pos0`` (B, M, 3) and ``pos1`` (B, N, 3).
+            tokens: base tokens tok0 (B, M, d), tok1 (B, N, d).
+
+        Returns:
+            Tokens(tok0, tok1, pe0 (B, M, d, 2), pe1 (B, N, d, 2)); the tokens plus the mass
+            embedding when enabled; codes in the tokens' dtype.
+        """
+        w = self.warp(p_t, cond)
+        pos1 = cond.pos1.to(w.warped0.dtype)
+        # A common per-item origin (the target centroid) keeps the angles small: the codes'
+        # relative geometry is unchanged, fp32 keeps more digits.
+        valid1 = cond.mask1[..., None].to(pos1.dtype)
+        count = valid1.sum(1).clamp_min(1.0)
+        origin = ((pos1 * valid1).sum(1) / count)[:, None, :]
+        dtype = tokens.tok0.dtype
+        pe0 = rotary_3d(w.warped0, self.d_model, self.voxel_size, origin).to(dtype)
+        pe1 = rotary_3d(pos1, self.d_model, self.voxel_size, origin).to(dtype)
+        tok0, tok1 = tokens.tok0, tokens.tok1
+        if self.mass0 is not None:
+            tok0 = tok0 + self.mass0(w.mass0[..., None].to(dtype))
+            tok1 = tok1 + self.mass1(w.mass1[..., None].to(dtype))
+        return Tokens(tok0, tok1, pe0, pe1)
+
+
+@EMBEDDINGS.register("procrustes_rotary")
+class ProcrustesRotaryEmbedding(_RotaryWarpEmbedding):
+    """Rigid match-to-warp: soft Procrustes from ``p_t``, rotary codes of the warped source.
+
+    Each source row i gets the soft target ``y_i = sum_j p_ij pos1_j / m_i`` and the weight
+    ``m_i = sum_j p_ij`` (its mass). Weighted Procrustes on (pos0_i, y_i, m_i) minimises
+    ``sum_ij p_ij ||R pos0_i + t - pos1_j||^2`` exactly (the spread of each row around y_i does
+    not depend on R, t), i.e. the rigid motion that best explains the whole soft matrix.
+    ``topk`` keeps only the k heaviest valid rows of each item (None = all valid rows).
+    Items whose fit is degenerate (no mass, all soft targets equal, collinear points) keep the
+    identity: the source is encoded where it is. No exception, no host synchronisation of our
+    own (``weighted_procrustes`` validates its inputs once).
+
+    Args:
+        d_model: token width, divisible by 6.
+        voxel_size: rotary voxel size in the units of the positions (default 0.08: Lepard's
+            3DMatch value, metres).
+        topk: None or an int >= 1.
+        mass_embedding: add ``Linear(1, d)`` of the row / column mass to the tokens.
+    """
+
+    def __init__(
+        self,
+        d_model: int,
+        voxel_size: float = 0.08,
+        topk: Optional[int] = None,
+        mass_embedding: bool = True,
+    ) -> None:
+        super().__init__(d_model, voxel_size, mass_embedding)
+        if topk is not None and (
+            isinstance(topk, bool) or not isinstance(topk, numbers.Integral) or topk < 1
+        ):
+            raise ValueError(f"topk: expected None or an int >= 1, got {topk!r}")
+        self.topk = None if topk is None else int(topk)
+
+    @torch.no_grad()
+    def warp(self, p_t: Tensor, cond: MatchingCondition) -> Warp:
+        """The soft-Procrustes warp of ``cond.pos0`` under ``p_t`` (B, M, N); no autograd."""
+        pos0, pos1 = _check_positions("procrustes_rotary", cond)
+        cdtype = _compute_dtype(p_t, pos0, pos1)
+        p = p_t.to(cdtype).masked_fill(~cond.pair_mask, 0.0)
+        x, y = pos0.to(cdtype), pos1.to(cdtype)
+        target, mass0 = soft_targets(p, y)
+        mass1 = p.sum(dim=1)
+        keep = cond.mask0
+        M = p.shape[1]
+        if self.topk is not None and self.topk < M:
+            ranked = mass0.masked_fill(~keep, float("-inf"))
+            best = ranked.topk(self.topk, dim=1).indices
+            keep = keep & torch.zeros_like(keep).scatter_(1, best, True)
+        R, t, degenerate = weighted_procrustes(x, target, mass0, keep)
+        eye = torch.eye(3, dtype=R.dtype, device=R.device).expand_as(R)
+        R = torch.where(degenerate[:, None, None], eye, R)
+        t = torch.where(degenerate[:, None], torch.zeros_like(t), t)
+        return Warp(apply_transform(x, R, t), mass0, mass1, R, t, degenerate)
+
+
+@EMBEDDINGS.register("flow_rotary")
+class FlowRotaryEmbedding(_RotaryWarpEmbedding):
+    """Deformable match-to-warp: every source point moves to its expected partner.
+
+    ``warped0_i = pos0_i + a_i (y_i - pos0_i)`` with the soft target ``y_i`` (row-normalised
+    ``p_t @ pos1``) and ``a_i = clamp(m_i, 0, 1)`` the row mass: the expected position when an
+    unmatched point stays where it is. A full row (mass 1) lands on its soft target, a row
+    without mass stays. No rigidity is imposed (``R`` = identity, ``t`` = 0 in :meth:`warp`).
+
+    Args:
+        d_model: token width, divisible by 6.
+        voxel_size: rotary voxel size in the units of the positions (Lepard's 4DMatch: 0.04 m).
+        mass_embedding: add ``Linear(1, d)`` of the row / column mass to the tokens.
+    """
+
+    @torch.no_grad()
+    def warp(self, p_t: Tensor, cond: MatchingCondition) -> Warp:
+        """The soft flow of ``cond.pos0`` under ``p_t`` (B, M, N); no autograd."""
+        pos0, pos1 = _check_positions("flow_rotary", cond)
+        cdtype = _compute_dtype(p_t, pos0, pos1)
+        p = p_t.to(cdtype).masked_fill(~cond.pair_mask, 0.0)
+        x, y = pos0.to(cdtype), pos1.to(cdtype)
+        target, mass0 = soft_targets(p, y)
+        # lerp is exact at weight 1 (a full row lands exactly on its soft target).
+        warped = torch.lerp(x, target, mass0.clamp(0.0, 1.0)[..., None])
+        B = p.shape[0]
+        eye = torch.eye(3, dtype=cdtype, device=p.device).expand(B, 3, 3).clone()
+        zeros = torch.zeros(B, 3, dtype=cdtype, device=p.device)
+        no = torch.zeros(B, dtype=torch.bool, device=p.device)
+        return Warp(warped, mass0, p.sum(dim=1), eye, zeros, no)
