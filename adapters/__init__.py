@@ -5,5 +5,13 @@ Importing this package registers the built-in adapters in ``diffreg_plugin.regis
 
 from .base import Adapter, HostCheckError, TapData, bind_arguments
 from .generic import GenericAdapter
+from .lepard import LepardAdapter
 
-__all__ = ["Adapter", "GenericAdapter", "HostCheckError", "TapData", "bind_arguments"]
+__all__ = [
+    "Adapter",
+    "GenericAdapter",
+    "HostCheckError",
+    "LepardAdapter",
+    "TapData",
+    "bind_arguments",
+]

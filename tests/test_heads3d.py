@@ -21,16 +21,6 @@ from diffreg_plugin.embeddings3d import FlowRotaryEmbedding, ProcrustesRotaryEmb
 from diffreg_plugin.positional import rope_2d, rotary_3d
 from diffreg_plugin.registry import DENOISERS, EMBEDDINGS
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny tensors: intra-op threads only spin on a shared 2-core machine (30 s vs 2 s here)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 SMALL = dict(feat_dim=8, d_model=24, n_layers=2, n_heads=2, voxel_size=0.1)
 
 
