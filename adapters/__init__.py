@@ -4,14 +4,19 @@ Importing this package registers the built-in adapters in ``diffreg_plugin.regis
 """
 
 from .base import Adapter, HostCheckError, TapData, bind_arguments
+from .eloftr import ELoFTRAdapter
 from .generic import GenericAdapter
+from .kornia_loftr import KorniaLoFTRAdapter, set_train_mode
 from .lepard import LepardAdapter
 
 __all__ = [
     "Adapter",
+    "ELoFTRAdapter",
     "GenericAdapter",
     "HostCheckError",
+    "KorniaLoFTRAdapter",
     "LepardAdapter",
     "TapData",
     "bind_arguments",
+    "set_train_mode",
 ]

@@ -230,8 +230,13 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         """Project logits (B, M, N) to the feasible set with the configured projection."""
         return self._projection(logits, cond.mask0, cond.mask1, **self._projection_kwargs())
 
-    def project_noisy(self, x_t: Tensor, cond: MatchingCondition) -> Tensor:
-        """Project the noisy matrix (B, M, N) scaled by ``input_scale``; no learnable dustbin."""
+    def project_noisy(
+        self, x_t: Tensor, cond: MatchingCondition, t: Optional[Tensor] = None
+    ) -> Tensor:
+        """Project the noisy matrix (B, M, N) scaled by ``input_scale``; no learnable dustbin.
+
+        ``t`` (B,) is given so that a subclass can make the read noise-aware; unused here.
+        """
         kwargs = self._projection_kwargs()
         if "dustbin" in kwargs and kwargs["dustbin"] is not None:
             kwargs["dustbin"] = kwargs["dustbin"].detach()
@@ -244,13 +249,37 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
             kwargs.setdefault("dustbin", self.dustbin)
         return kwargs
 
+    feature_dims: tuple[Optional[int], Optional[int]] = (None, None)
+    """Expected widths (C0, C1) of ``cond.feats0/feats1``; None = any (set by subclasses)."""
+
+    def check_condition(self, cond: MatchingCondition) -> None:
+        """Raise a ValueError when ``cond`` does not fit this head (extend in subclasses).
+
+        Called by ``forward``, ``training_loss`` and ``sample`` before any work, so a wrong
+        input fails clearly even when M or N is 0.
+        """
+        for name, feats, width in zip(("feats0", "feats1"), (cond.feats0, cond.feats1),
+                                      self.feature_dims):  # fmt: skip
+            if width is not None and feats.shape[-1] != width:
+                raise ValueError(
+                    f"{name}: expected {width} channels (the head's feat_dim), got shape "
+                    f"{tuple(feats.shape)}"
+                )
+
     # ----- one step, the loss, sampling --------------------------------------------------------
     def forward(self, x_t: Tensor, t: Tensor, cond: MatchingCondition) -> DenoiseOutput:
-        """One denoise step: predict the clean matrix E0 from ``x_t`` (B, M, N) at ``t`` (B,)."""
+        """One denoise step: predict the clean matrix E0 from ``x_t`` (B, M, N) at ``t`` (B,).
+
+        M = 0 or N = 0 gives empty outputs.
+        """
         B, M, N = cond.shape
         check_tensor("x_t", x_t, (B, M, N), floating=True, finite=True)
         self._check_timesteps(t, B, x_t.device)
-        tokens = self.embed(self.project_noisy(x_t, cond), t, cond)
+        self.check_condition(cond)
+        if M == 0 or N == 0:
+            empty = x_t.new_zeros(B, M, N, dtype=torch.promote_types(x_t.dtype, torch.float32))
+            return DenoiseOutput(empty, empty)
+        tokens = self.embed(self.project_noisy(x_t, cond, t), t, cond)
         tokens = self.transformer(tokens, cond)
         logits = self.logits(tokens, cond)
         return DenoiseOutput(self.project(logits, cond), logits)
@@ -276,6 +305,7 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
             connected to every parameter (so distributed training sees a gradient for each).
         """
         B, M, N = cond.shape
+        self.check_condition(cond)
         check_tensor("target", target, (B, M, N))
         if not (target.dtype == torch.bool or target.is_floating_point()):
             raise ValueError(
@@ -341,6 +371,7 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
             autograd. M = 0 or N = 0 gives an empty matrix.
         """
         B, M, N = cond.shape
+        self.check_condition(cond)
         if init is not None:
             check_tensor("init", init, (B, M, N), floating=True, finite=True)
             if start_t is None:

@@ -8,14 +8,37 @@ what ``p_t`` implies (a warp), optionally with positional codes for the attentio
 
 from __future__ import annotations
 
+import inspect
 import math
-from typing import Optional
+from typing import Any, Mapping, Optional
 
 import torch
 from torch import Tensor, nn
 
 from .api import MatchingCondition, Tokens
 from .registry import EMBEDDINGS
+
+
+def build_embedding(
+    name: str, d_model: int, options: Mapping[str, Any], defaults: Mapping[str, Any]
+) -> nn.Module:
+    """Build the registered embedding ``name`` as ``cls(d_model, **options)``.
+
+    ``defaults`` (head-wide settings such as ``voxel_size``) fill in the options the class
+    accepts and ``options`` does not set; a third-party embedding without them still builds.
+    """
+    cls = EMBEDDINGS.get(name)
+    try:
+        params = inspect.signature(cls).parameters.values()
+    except (TypeError, ValueError):
+        params = ()
+    takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params)
+    accepted = {p.name for p in params}
+    kwargs = dict(options)
+    for key, value in defaults.items():
+        if takes_any or key in accepted:
+            kwargs.setdefault(key, value)
+    return cls(d_model, **kwargs)
 
 
 def fourier_features(x: Tensor, n_freqs: int) -> Tensor:

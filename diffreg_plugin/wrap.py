@@ -63,6 +63,7 @@ class WrapState:
         loss_weight: the factor of the diffusion loss in the host's loss.
         seed: seed of the private generators.
         loss_module_name: the hooked loss module (its name, or its type for an external one).
+        loss_module: the hooked loss module itself (kept alive with the host).
         handles: every hook handle; removed by :func:`unwrap`.
         generator: the private generator of the training noise (created on the data's device at
             the first training call, seeded with ``seed``); the host's global RNG is not used.
@@ -81,6 +82,8 @@ class WrapState:
     loss_weight: float
     seed: int
     loss_module_name: Optional[str] = None
+    # a strong reference: the hook handle on an external loss module only holds a weak one
+    loss_module: Optional[nn.Module] = None
     handles: list = dataclasses.field(default_factory=list)
     generator: Optional[torch.Generator] = None
     pending_loss: Optional[Tensor] = None
@@ -206,7 +209,7 @@ def wrap(
     state = WrapState(
         adapter=adapter, head=head, train_mode=train_mode, eval_mode=eval_mode,
         num_steps=num_steps, sample_kwargs=sample_kwargs, loss_weight=float(loss_weight),
-        seed=seed, loss_module_name=loss_name,
+        seed=seed, loss_module_name=loss_name, loss_module=loss_mod,
     )  # fmt: skip
     device = _module_device(host)
     try:

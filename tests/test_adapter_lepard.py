@@ -54,7 +54,7 @@ def make_head(feat_dim: int = FEAT, seed: int = 0) -> nn.Module:
             "rigid3d", feat_dim=feat_dim, d_model=48, n_layers=2, n_heads=4, sinkhorn_iters=5,
             voxel_size=0.25,
         )  # fmt: skip
-    return create_denoiser("generic", feat_dim0=feat_dim, d_model=16, n_layers=2, n_heads=2)
+    return create_denoiser("generic", feat_dim=feat_dim, d_model=16, n_layers=2, n_heads=2)
 
 
 def wrapped_pair(**wrap_kwargs):

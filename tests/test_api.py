@@ -14,7 +14,7 @@ from diffreg_plugin.denoisers import GenericConfig
 
 def small_head(**overrides):
     torch.manual_seed(0)
-    options = dict(feat_dim0=8, d_model=16, n_layers=2, n_heads=2)
+    options = dict(feat_dim=8, d_model=16, n_layers=2, n_heads=2)
     options.update(overrides)
     return create_denoiser("generic", **options)
 

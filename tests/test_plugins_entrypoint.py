@@ -120,7 +120,7 @@ def test_denoiser_with_plugin_projection(plugin_on_path):
         pytest.skip("the generic denoiser is not registered yet")
     torch.manual_seed(0)
     denoiser = create_denoiser("generic", projection=NAME, d_model=16, n_layers=2, n_heads=2)
-    channels = getattr(denoiser.config, "feat_dim0", 16)
+    channels = getattr(denoiser.config, "feat_dim", 16)
     B, M, N = 2, 5, 6
     mask0 = torch.ones(B, M, dtype=torch.bool)
     mask1 = torch.ones(B, N, dtype=torch.bool)

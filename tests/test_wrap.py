@@ -44,7 +44,7 @@ STEPS = 2
 
 def make_head(seed: int = 0) -> nn.Module:
     torch.manual_seed(seed)
-    return create_denoiser("generic", d_model=16, n_layers=2, n_heads=2, feat_dim0=FEAT_DIM)
+    return create_denoiser("generic", d_model=16, n_layers=2, n_heads=2, feat_dim=FEAT_DIM)
 
 
 def make_host(seed: int = 0) -> DictHost:
@@ -520,3 +520,14 @@ def test_default_inject_loss_types():
         adapter.inject_loss((loss,), loss, 1.0, (), {})
     with pytest.raises(NotImplementedError, match="minimal adapter"):
         adapter.write_back(None, None, None, (), {}, None, "replace")
+
+
+def test_deepcopy_survives_a_collected_external_loss_module():
+    import copy
+    import gc
+
+    host = DictHost()
+    wrap(host, "generic", make_head(), loss_module=HostLoss(), **generic_options())
+    gc.collect()  # the caller kept no reference to the loss module
+    clone = copy.deepcopy(host)
+    assert is_wrapped(clone)

@@ -66,7 +66,7 @@ def bench_step(tokens: int, d_model: int, n_layers: int, repeats: int) -> dict:
     """One denoise step of the generic head on a (1, tokens, tokens) problem."""
     torch_state = torch.random.get_rng_state()
     torch.manual_seed(0)
-    head = create_denoiser("generic", feat_dim0=d_model, d_model=d_model, n_layers=n_layers)
+    head = create_denoiser("generic", feat_dim=d_model, d_model=d_model, n_layers=n_layers)
     torch.random.set_rng_state(torch_state)
     g = torch.Generator().manual_seed(0)
     cond = MatchingCondition(

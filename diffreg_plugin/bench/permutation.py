@@ -131,7 +131,7 @@ def run(quick: bool = False, seed: int = 0, head: Optional[MatchingMatrixDenoise
     if head is None:
         torch.manual_seed(seed)  # parameter init only; the global state is restored below
         head = create_denoiser(
-            "generic", feat_dim0=problem.feat_dim, d_model=32, n_layers=2, n_heads=4
+            "generic", feat_dim=problem.feat_dim, d_model=32, n_layers=2, n_heads=4
         )
         torch.random.set_rng_state(torch_state)
     steps = 150 if quick else 600

@@ -1,6 +1,7 @@
 """Concrete denoising heads, registered in ``DENOISERS`` on import."""
 
 from .generic import GenericConfig, GenericDenoiser
+from .image2d import Image2DConfig, Image2DDenoiser
 from .rigid3d import Deformable3DConfig, Deformable3DDenoiser, Rigid3DConfig, Rigid3DDenoiser
 
 __all__ = [
@@ -8,6 +9,8 @@ __all__ = [
     "Deformable3DDenoiser",
     "GenericConfig",
     "GenericDenoiser",
+    "Image2DConfig",
+    "Image2DDenoiser",
     "Rigid3DConfig",
     "Rigid3DDenoiser",
 ]

@@ -10,18 +10,19 @@ from torch import Tensor, nn
 
 from ..api import DenoiserConfig, MatchingCondition, MatchingMatrixDenoiser, Tokens
 from ..attention import InterleavedTransformer, TimestepEmbedding
-from ..registry import DENOISERS, EMBEDDINGS
+from ..embeddings import build_embedding
+from ..registry import DENOISERS
 
 
 @dataclasses.dataclass(frozen=True)
 class GenericConfig(DenoiserConfig):
     """Options of the ``generic`` denoiser.
 
-    feat_dim0 / feat_dim1: widths C0 / C1 of ``cond.feats0`` / ``cond.feats1``
-        (feat_dim1 = None: same as feat_dim0).
+    feat_dim: width C0 of ``cond.feats0`` (and of ``cond.feats1`` unless feat_dim1 is set).
+    feat_dim1: width C1 of ``cond.feats1`` when the two sides differ.
     """
 
-    feat_dim0: int = 64
+    feat_dim: int = 64
     feat_dim1: Optional[int] = None
 
 
@@ -41,23 +42,17 @@ class GenericDenoiser(MatchingMatrixDenoiser):
         super().__init__(config, **overrides)
         cfg = self.config
         d = cfg.d_model
-        dim1 = cfg.feat_dim1 if cfg.feat_dim1 is not None else cfg.feat_dim0
-        self.input0 = nn.Sequential(nn.LayerNorm(cfg.feat_dim0), nn.Linear(cfg.feat_dim0, d))
+        dim1 = cfg.feat_dim1 if cfg.feat_dim1 is not None else cfg.feat_dim
+        self.input0 = nn.Sequential(nn.LayerNorm(cfg.feat_dim), nn.Linear(cfg.feat_dim, d))
         self.input1 = nn.Sequential(nn.LayerNorm(dim1), nn.Linear(dim1, d))
-        self.warp = EMBEDDINGS.get(cfg.embedding)(d, **dict(cfg.embedding_options))
+        self.feature_dims = (cfg.feat_dim, dim1)
+        self.warp = build_embedding(cfg.embedding, d, cfg.embedding_options, {})
         self.time = TimestepEmbedding(d) if cfg.timestep_embedding else None
         self.attention = InterleavedTransformer(d, cfg.n_heads, cfg.n_layers)
         self.out0 = nn.Linear(d, d)
         self.out1 = nn.Linear(d, d)
 
     def embed(self, p_t: Tensor, t: Tensor, cond: MatchingCondition) -> Tokens:
-        for name, feats, layer in (("feats0", cond.feats0, self.input0),
-                                   ("feats1", cond.feats1, self.input1)):  # fmt: skip
-            if feats.shape[-1] != layer[0].normalized_shape[0]:
-                raise ValueError(
-                    f"{name}: expected {layer[0].normalized_shape[0]} channels (config "
-                    f"feat_dim0/feat_dim1), got shape {tuple(feats.shape)}"
-                )
         tokens = Tokens(self.input0(cond.feats0), self.input1(cond.feats1))
         if self.time is not None:
             emb = self.time(t)[:, None]

@@ -13,16 +13,15 @@ dustbin (3D pairs overlap partially).
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import math
 from typing import Any, Optional
 
 from torch import Tensor, nn
 
-from .. import embeddings3d as _embeddings3d  # noqa: F401  (registers the 3D embeddings)
 from ..api import DenoiserConfig, MatchingCondition, MatchingMatrixDenoiser, Tokens
 from ..attention import InterleavedTransformer, TimestepEmbedding, apply_rotary
-from ..registry import DENOISERS, EMBEDDINGS
+from ..embeddings import build_embedding
+from ..registry import DENOISERS
 
 __all__ = ["Rigid3DConfig", "Deformable3DConfig", "Rigid3DDenoiser", "Deformable3DDenoiser"]
 
@@ -82,15 +81,6 @@ class Deformable3DConfig(Rigid3DConfig):
     voxel_size: float = 0.04
 
 
-def _accepts(cls: Any, name: str) -> bool:
-    """Whether ``cls(d_model, **options)`` takes the keyword ``name``."""
-    try:
-        params = inspect.signature(cls).parameters.values()
-    except (TypeError, ValueError):
-        return False
-    return any(p.name == name or p.kind is inspect.Parameter.VAR_KEYWORD for p in params)
-
-
 @DENOISERS.register("rigid3d")
 class Rigid3DDenoiser(MatchingMatrixDenoiser):
     """Diff-Reg's 3D head for rigid registration (3DMatch-style hosts such as Lepard).
@@ -107,11 +97,10 @@ class Rigid3DDenoiser(MatchingMatrixDenoiser):
         d = cfg.d_model
         self.input0 = nn.Sequential(nn.LayerNorm(cfg.feat_dim), nn.Linear(cfg.feat_dim, d))
         self.input1 = nn.Sequential(nn.LayerNorm(cfg.feat_dim), nn.Linear(cfg.feat_dim, d))
-        embedding_cls = EMBEDDINGS.get(cfg.embedding)
-        options = dict(cfg.embedding_options)
-        if _accepts(embedding_cls, "voxel_size"):
-            options.setdefault("voxel_size", cfg.voxel_size)
-        self.warp = embedding_cls(d, **options)
+        self.feature_dims = (cfg.feat_dim, cfg.feat_dim)
+        self.warp = build_embedding(
+            cfg.embedding, d, cfg.embedding_options, {"voxel_size": cfg.voxel_size}
+        )
         self.time = TimestepEmbedding(d) if cfg.timestep_embedding else None
         self.attention = InterleavedTransformer(d, cfg.n_heads, cfg.n_layers)
         # Bias-free: a bias only adds row/column constants, which Sinkhorn cancels.
@@ -120,12 +109,6 @@ class Rigid3DDenoiser(MatchingMatrixDenoiser):
 
     def embed(self, p_t: Tensor, t: Tensor, cond: MatchingCondition) -> Tokens:
         """Feature tokens plus the warp embedding of ``p_t`` (B, M, N) (and of ``t`` (B,))."""
-        for name, feats in (("feats0", cond.feats0), ("feats1", cond.feats1)):
-            if feats.shape[-1] != self.config.feat_dim:
-                raise ValueError(
-                    f"{name}: expected {self.config.feat_dim} channels (config feat_dim), "
-                    f"got shape {tuple(feats.shape)}"
-                )
         tokens = Tokens(self.input0(cond.feats0), self.input1(cond.feats1))
         if self.time is not None:
             emb = self.time(t)[:, None]
