@@ -6,9 +6,13 @@ STAMP := $(VENV)/.installed
 .PHONY: test demo lint bench-ops clean
 
 $(STAMP): pyproject.toml
+	@# open3d imports only with libusb (a Debian package); install it when missing.
+	if command -v dpkg >/dev/null && ! dpkg -s libusb-1.0-0 >/dev/null 2>&1; then \
+		apt-get update -qq && apt-get install -y -qq libusb-1.0-0; fi
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q -e '.[dev,bench3d]'
+	$(PY) -m pip install -q --no-deps 'pyvista>=0.43'
 	touch $(STAMP)
 
 lint: $(STAMP)

@@ -1,10 +1,10 @@
-"""A small host-agnostic denoiser: features + soft warp -> interleaved attention -> logits."""
+"""A small host-agnostic denoiser: features + warp embedding -> interleaved attention -> logits."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Optional
+from typing import Any, Optional
 
 from torch import Tensor, nn
 
@@ -25,34 +25,50 @@ class GenericConfig(DenoiserConfig):
     feat_dim: int = 64
     feat_dim1: Optional[int] = None
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.feat_dim < 1 or (self.feat_dim1 is not None and self.feat_dim1 < 1):
+            raise ValueError(
+                f"feat_dim/feat_dim1 must be >= 1, got {self.feat_dim}, {self.feat_dim1}"
+            )
+
 
 @DENOISERS.register("generic")
 class GenericDenoiser(MatchingMatrixDenoiser):
     """The reference head of the API, usable with any host that gives features.
 
     embed: LayerNorm + Linear of each side's features, plus the registered match-to-warp
-    embedding of the projected noisy matrix (``soft_warp`` by default), plus an optional timestep
-    embedding. transformer: ``n_layers`` alternating self/cross layers. logits:
-    ``<W0 f0, W1 f1> / sqrt(d)``. project: the configured projection (Sinkhorn by default).
+    embedding of the projected noisy matrix (``soft_warp`` by default; it may add positional
+    codes that every attention layer applies to q and k), plus an optional timestep embedding.
+    transformer: ``n_layers`` alternating self/cross layers. logits: ``<W0 f0, W1 f1> / sqrt(d)``
+    with bias-free projections (a bias only adds row/column constants, which the projections
+    cancel). project: the configured projection (Sinkhorn by default).
     """
 
     config_class = GenericConfig
 
-    def __init__(self, config: Optional[GenericConfig] = None, **overrides) -> None:
+    def __init__(self, config: Optional[GenericConfig] = None, **overrides: Any) -> None:
         super().__init__(config, **overrides)
         cfg = self.config
         d = cfg.d_model
         dim1 = cfg.feat_dim1 if cfg.feat_dim1 is not None else cfg.feat_dim
+        self.feature_dims = (cfg.feat_dim, dim1)
         self.input0 = nn.Sequential(nn.LayerNorm(cfg.feat_dim), nn.Linear(cfg.feat_dim, d))
         self.input1 = nn.Sequential(nn.LayerNorm(dim1), nn.Linear(dim1, d))
-        self.feature_dims = (cfg.feat_dim, dim1)
-        self.warp = build_embedding(cfg.embedding, d, cfg.embedding_options, {})
+        self.warp = build_embedding(
+            cfg.embedding, d, cfg.embedding_options, self.embedding_defaults()
+        )
         self.time = TimestepEmbedding(d) if cfg.timestep_embedding else None
         self.attention = InterleavedTransformer(d, cfg.n_heads, cfg.n_layers)
-        self.out0 = nn.Linear(d, d)
-        self.out1 = nn.Linear(d, d)
+        self.out0 = nn.Linear(d, d, bias=False)
+        self.out1 = nn.Linear(d, d, bias=False)
+
+    def embedding_defaults(self) -> dict:
+        """Head-wide options handed to the embedding when it accepts them (none here)."""
+        return {}
 
     def embed(self, p_t: Tensor, t: Tensor, cond: MatchingCondition) -> Tokens:
+        """Feature tokens plus the warp embedding of ``p_t`` (B, M, N) (and of ``t`` (B,))."""
         tokens = Tokens(self.input0(cond.feats0), self.input1(cond.feats1))
         if self.time is not None:
             emb = self.time(t)[:, None]
@@ -60,11 +76,13 @@ class GenericDenoiser(MatchingMatrixDenoiser):
         return self.warp(p_t, cond, tokens)
 
     def transformer(self, tokens: Tokens, cond: MatchingCondition) -> Tokens:
+        """Interleaved self/cross attention; positional codes (if any) on every layer's q and k."""
         tok0, tok1 = self.attention(
             tokens.tok0, tokens.tok1, cond.mask0, cond.mask1, tokens.pe0, tokens.pe1
         )
         return Tokens(tok0, tok1, tokens.pe0, tokens.pe1)
 
     def logits(self, tokens: Tokens, cond: MatchingCondition) -> Tensor:
-        scale = 1.0 / math.sqrt(self.config.d_model)
-        return (self.out0(tokens.tok0) @ self.out1(tokens.tok1).transpose(1, 2)) * scale
+        """``<W0 f0, W1 f1> / sqrt(d)``, (B, M, N)."""
+        f0, f1 = self.out0(tokens.tok0), self.out1(tokens.tok1)
+        return (f0 @ f1.transpose(1, 2)) / math.sqrt(self.config.d_model)

@@ -14,20 +14,19 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Optional
 
-from torch import Tensor, nn
+from torch import Tensor
 
-from ..api import DenoiserConfig, MatchingCondition, MatchingMatrixDenoiser, Tokens
-from ..attention import InterleavedTransformer, TimestepEmbedding, apply_rotary
-from ..embeddings import build_embedding
+from ..api import MatchingCondition, Tokens
+from ..attention import apply_rotary
 from ..registry import DENOISERS
+from .generic import GenericConfig, GenericDenoiser
 
 __all__ = ["Rigid3DConfig", "Deformable3DConfig", "Rigid3DDenoiser", "Deformable3DDenoiser"]
 
 
 @dataclasses.dataclass(frozen=True)
-class Rigid3DConfig(DenoiserConfig):
+class Rigid3DConfig(GenericConfig):
     """Options of the ``rigid3d`` head (the shared ones are documented on ``DenoiserConfig``).
 
     feat_dim: width C of the host's superpoint features ``cond.feats0`` / ``cond.feats1``.
@@ -65,8 +64,6 @@ class Rigid3DConfig(DenoiserConfig):
             )
         if not self.voxel_size > 0:
             raise ValueError(f"voxel_size must be > 0, got {self.voxel_size}")
-        if self.feat_dim < 1:
-            raise ValueError(f"feat_dim must be >= 1, got {self.feat_dim}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,48 +79,21 @@ class Deformable3DConfig(Rigid3DConfig):
 
 
 @DENOISERS.register("rigid3d")
-class Rigid3DDenoiser(MatchingMatrixDenoiser):
+class Rigid3DDenoiser(GenericDenoiser):
     """Diff-Reg's 3D head for rigid registration (3DMatch-style hosts such as Lepard).
 
-    Needs ``cond.pos0`` (B, M, 3) and ``cond.pos1`` (B, N, 3) (with the built-in embeddings) and
-    features of width ``feat_dim`` on both sides. See the module docstring for the stages.
+    The generic network with the 3D warp embeddings and their rotary codes. Needs
+    ``cond.pos0`` (B, M, 3) and ``cond.pos1`` (B, N, 3) (with the built-in embeddings) and
+    features of width ``feat_dim``. See the module docstring for the stages.
     """
 
     config_class = Rigid3DConfig
 
-    def __init__(self, config: Optional[Rigid3DConfig] = None, **overrides: Any) -> None:
-        super().__init__(config, **overrides)
-        cfg = self.config
-        d = cfg.d_model
-        self.input0 = nn.Sequential(nn.LayerNorm(cfg.feat_dim), nn.Linear(cfg.feat_dim, d))
-        self.input1 = nn.Sequential(nn.LayerNorm(cfg.feat_dim), nn.Linear(cfg.feat_dim, d))
-        self.feature_dims = (cfg.feat_dim, cfg.feat_dim)
-        self.warp = build_embedding(
-            cfg.embedding, d, cfg.embedding_options, {"voxel_size": cfg.voxel_size}
-        )
-        self.time = TimestepEmbedding(d) if cfg.timestep_embedding else None
-        self.attention = InterleavedTransformer(d, cfg.n_heads, cfg.n_layers)
-        # Bias-free: a bias only adds row/column constants, which Sinkhorn cancels.
-        self.out0 = nn.Linear(d, d, bias=False)
-        self.out1 = nn.Linear(d, d, bias=False)
-
-    def embed(self, p_t: Tensor, t: Tensor, cond: MatchingCondition) -> Tokens:
-        """Feature tokens plus the warp embedding of ``p_t`` (B, M, N) (and of ``t`` (B,))."""
-        tokens = Tokens(self.input0(cond.feats0), self.input1(cond.feats1))
-        if self.time is not None:
-            emb = self.time(t)[:, None]
-            tokens = Tokens(tokens.tok0 + emb, tokens.tok1 + emb)
-        return self.warp(p_t, cond, tokens)
-
-    def transformer(self, tokens: Tokens, cond: MatchingCondition) -> Tokens:
-        """Interleaved self/cross attention with the rotary codes on every layer's q and k."""
-        tok0, tok1 = self.attention(
-            tokens.tok0, tokens.tok1, cond.mask0, cond.mask1, tokens.pe0, tokens.pe1
-        )
-        return Tokens(tok0, tok1, tokens.pe0, tokens.pe1)
+    def embedding_defaults(self) -> dict:
+        return {"voxel_size": self.config.voxel_size}
 
     def logits(self, tokens: Tokens, cond: MatchingCondition) -> Tensor:
-        """``<W0 f0, W1 f1> / sqrt(d)``, (B, M, N)."""
+        """``<W0 f0, W1 f1> / sqrt(d)``, (B, M, N), optionally with the rotary codes applied."""
         f0, f1 = self.out0(tokens.tok0), self.out1(tokens.tok1)
         if self.config.rotary_logits and tokens.pe0 is not None and tokens.pe1 is not None:
             # One "head" spanning all channels: apply_rotary expects (B, H, L, dh).

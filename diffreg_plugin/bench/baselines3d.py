@@ -1,0 +1,254 @@
+"""Classical 3D registration baselines a user would pick instead of a learned matcher.
+
+- :func:`fpfh_ransac`: rigid. FPFH descriptors on voxel-downsampled clouds, RANSAC over their
+  nearest-neighbour matches, then optional point-to-point ICP; Open3D's implementation.
+- :func:`cpd_nonrigid`: non-rigid. Coherent Point Drift (Myronenko and Song), the Gaussian
+  motion-coherence model, through the ``pycpd`` package (pure numpy).
+
+Both take (N, 3) arrays (numpy, or anything ``np.asarray`` accepts such as CPU tensors) in any
+unit, use the convention ``tgt ≈ src @ R.T + t`` (and ``src + flow ≈`` its place in the target)
+and return the wall time in seconds of the whole call, feature computation included. The
+optional packages are imported inside the functions; when one is missing an ImportError says
+what to install (the ``bench3d`` extra, or the package itself).
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import time
+from typing import Tuple
+
+import numpy as np
+
+__all__ = ["cpd_nonrigid", "fpfh_ransac"]
+
+_OPEN3D_HINT = (
+    "fpfh_ransac needs open3d: install the 'bench3d' extra (pip install 'diffreg-plugin[bench3d]') "
+    "or the package itself (pip install open3d-cpu, or open3d; on Debian open3d also needs the "
+    "system library libusb-1.0-0)"
+)
+_PYCPD_HINT = (
+    "cpd_nonrigid needs pycpd: install the 'bench3d' extra (pip install 'diffreg-plugin[bench3d]') "
+    "or the package itself (pip install pycpd)"
+)
+
+
+def _points(name: str, value: object, minimum: int) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name}: expected an (N, 3) array, got {type(value).__name__}") from None
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name}: expected an array of shape (N, 3), got {arr.shape}")
+    if len(arr) < minimum:
+        raise ValueError(f"{name}: expected at least {minimum} points, got {len(arr)}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name}: contains NaN or Inf values")
+    return arr
+
+
+def _positive(name: str, value: object, allow_zero: bool = False) -> float:
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if ok:
+        value = float(value)
+        ok = math.isfinite(value) and (value >= 0 if allow_zero else value > 0)
+    if not ok:
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name}: expected a finite number {bound}, got {value!r}")
+    return value
+
+
+def _count(name: str, value: object, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise ValueError(f"{name}: expected an int >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def fpfh_ransac(
+    src: np.ndarray,
+    tgt: np.ndarray,
+    voxel_size: float,
+    *,
+    icp: bool = True,
+    max_iterations: int = 100_000,
+    confidence: float = 0.999,
+    mutual_filter: bool = True,
+    seed: int = 0,
+) -> Tuple[np.ndarray, np.ndarray, float]:
+    """Global rigid registration with FPFH features and RANSAC (Open3D), then point-to-point ICP.
+
+    Every radius scales with ``voxel_size`` (Open3D's usual recipe): both clouds are downsampled
+    on a voxel grid of that size; normals are estimated within 2 voxels (up to 30 neighbours);
+    FPFH within 5 voxels (up to 100 neighbours); RANSAC draws 3 feature matches per hypothesis,
+    prunes it with an edge-length check (0.9) and a distance check, and counts inliers within
+    1.5 voxels; ICP refines on the full-resolution clouds with a 1-voxel correspondence distance.
+    A good ``voxel_size`` is 2-3 times the point spacing (0.02-0.03 for 1024 points on a shape
+    of diameter 1).
+
+    Open3D has no per-call generator: ``seed`` reseeds Open3D's own global generator
+    (``open3d.utility.random.seed``) before RANSAC. RANSAC runs on several threads, so two calls
+    with the same seed usually, but not always, agree.
+
+    Args:
+        src: (N, 3) source points.
+        tgt: (M, 3) target points.
+        voxel_size: voxel size (> 0), unit of the points.
+        icp: refine with point-to-point ICP.
+        max_iterations: RANSAC iteration cap.
+        confidence: RANSAC stopping confidence in (0, 1].
+        mutual_filter: keep only mutual nearest feature matches.
+        seed: seed of Open3D's generator (>= 0).
+
+    Returns:
+        ``(R, t, seconds)``: (3, 3) float64 rotation and (3,) float64 translation with
+        ``tgt ≈ src @ R.T + t``, and the wall time of the call.
+
+    Raises:
+        ImportError: when open3d is not installed (says what to install).
+        ValueError: naming the argument for bad inputs.
+    """
+    src_np, tgt_np = _points("src", src, 8), _points("tgt", tgt, 8)
+    voxel = _positive("voxel_size", voxel_size)
+    iters = _count("max_iterations", max_iterations, 1)
+    conf = _positive("confidence", confidence)
+    if conf > 1.0:
+        raise ValueError(f"confidence: expected a number in (0, 1], got {confidence!r}")
+    seed = _count("seed", seed, 0)
+    try:
+        import open3d as o3d
+    except ImportError as err:
+        raise ImportError(f"{_OPEN3D_HINT} ({err})") from err
+    reg = o3d.pipelines.registration
+    start = time.perf_counter()
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        full_s = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src_np))
+        full_t = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt_np))
+        down_s, down_t = full_s.voxel_down_sample(voxel), full_t.voxel_down_sample(voxel)
+        feats = []
+        for cloud in (down_s, down_t):
+            cloud.estimate_normals(
+                o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30)
+            )
+            feats.append(
+                reg.compute_fpfh_feature(
+                    cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)
+                )
+            )
+        o3d.utility.random.seed(seed)
+        result = reg.registration_ransac_based_on_feature_matching(
+            down_s,
+            down_t,
+            feats[0],
+            feats[1],
+            mutual_filter,
+            1.5 * voxel,
+            reg.TransformationEstimationPointToPoint(False),
+            3,
+            [
+                reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+                reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel),
+            ],
+            reg.RANSACConvergenceCriteria(iters, conf),
+        )
+        transform = np.asarray(result.transformation, dtype=np.float64)
+        if icp:
+            refined = reg.registration_icp(
+                full_s,
+                full_t,
+                voxel,
+                transform,
+                reg.TransformationEstimationPointToPoint(False),
+                reg.ICPConvergenceCriteria(max_iteration=50),
+            )
+            transform = np.asarray(refined.transformation, dtype=np.float64)
+    seconds = time.perf_counter() - start
+    return transform[:3, :3].copy(), transform[:3, 3].copy(), seconds
+
+
+def _gaussian_kernel(a: np.ndarray, b: np.ndarray, beta: float) -> np.ndarray:
+    d2 = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T
+    return np.exp(-np.maximum(d2, 0.0) / (2.0 * beta * beta))
+
+
+def cpd_nonrigid(
+    src: np.ndarray,
+    tgt: np.ndarray,
+    *,
+    beta: float = 2.0,
+    lam: float = 2.0,
+    w: float = 0.2,
+    max_iterations: int = 100,
+    tolerance: float = 1e-5,
+    max_points: int = 512,
+    seed: int = 0,
+) -> Tuple[np.ndarray, float]:
+    """Non-rigid Coherent Point Drift (pycpd): a smooth flow that moves ``src`` onto ``tgt``.
+
+    Both clouds are first normalised together (one centre, one scale: the RMS distance to the
+    centre of all points), so ``beta`` and ``lam`` are in those units whatever the data's unit.
+    The source is the Gaussian mixture's centroids, displaced by ``G W`` with the Gaussian kernel
+    ``G`` of width ``beta``. Clouds larger than ``max_points`` are randomly subsampled (seeded);
+    the fitted motion field ``v(z) = sum_k exp(-|z - y_k|^2 / (2 beta^2)) w_k`` is then
+    evaluated at every source point, so the flow is defined for all of them. pycpd's cost is
+    O(M N) memory and O(M^3) time per iteration (M = N = 512: about 0.05 s per iteration on
+    one CPU core). The defaults are CPD's (``beta = lam = 2`` on normalised data) with an
+    outlier weight of 0.2, since part of each partial view has no counterpart.
+
+    Args:
+        src: (N, 3) source points.
+        tgt: (M, 3) target points.
+        beta: kernel width (> 0), normalised units (the clouds' RMS radius is 1); larger is
+            smoother.
+        lam: regularisation weight (> 0, pycpd's ``alpha``); larger is stiffer.
+        w: weight of the uniform outlier component, in [0, 1).
+        max_iterations: EM iteration cap (>= 1).
+        tolerance: stop when the mixture variance changes by less than this (normalised units).
+        max_points: subsample each cloud to at most this many points (>= 3).
+        seed: seed of the subsampling (>= 0).
+
+    Returns:
+        ``(flow, seconds)``: (N, 3) float64 flow in the unit of the points (``src + flow`` is
+        each point's estimated place in the target), and the wall time of the call.
+
+    Raises:
+        ImportError: when pycpd is not installed (says what to install).
+        ValueError: naming the argument for bad inputs.
+    """
+    src_np, tgt_np = _points("src", src, 3), _points("tgt", tgt, 3)
+    beta = _positive("beta", beta)
+    lam = _positive("lam", lam)
+    w = _positive("w", w, allow_zero=True)
+    if w >= 1.0:
+        raise ValueError(f"w: expected a number in [0, 1), got {w!r}")
+    iters = _count("max_iterations", max_iterations, 1)
+    tol = _positive("tolerance", tolerance, allow_zero=True)
+    cap = _count("max_points", max_points, 3)
+    seed = _count("seed", seed, 0)
+    try:
+        from pycpd import DeformableRegistration
+    except ImportError as err:
+        raise ImportError(f"{_PYCPD_HINT} ({err})") from err
+    start = time.perf_counter()
+    both = np.concatenate([src_np, tgt_np])
+    center = both.mean(0)
+    scale = float(np.sqrt(((both - center) ** 2).sum(1).mean()))
+    if not scale > 0:
+        raise ValueError("src: all points of src and tgt coincide; nothing to register")
+    y_all, x_all = (src_np - center) / scale, (tgt_np - center) / scale
+    rng = np.random.default_rng(seed)
+    y = y_all[rng.choice(len(y_all), cap, replace=False)] if len(y_all) > cap else y_all
+    x = x_all[rng.choice(len(x_all), cap, replace=False)] if len(x_all) > cap else x_all
+    solver = DeformableRegistration(
+        X=np.ascontiguousarray(x),
+        Y=np.ascontiguousarray(y),
+        alpha=lam,
+        beta=beta,
+        w=w,
+        max_iterations=iters,
+        tolerance=tol,
+    )
+    solver.register()
+    flow = _gaussian_kernel(y_all, y, beta) @ solver.W * scale
+    seconds = time.perf_counter() - start
+    return flow, seconds
