@@ -278,7 +278,12 @@ PROJECTIONS = Registry("projection", "diffreg_plugin.projections", ("diffreg_plu
 EMBEDDINGS = Registry(
     "embedding",
     "diffreg_plugin.embeddings",
-    ("diffreg_plugin.embeddings", "diffreg_plugin.embeddings2d", "diffreg_plugin.embeddings3d"),
+    (
+        "diffreg_plugin.embeddings",
+        "diffreg_plugin.embeddings2d",
+        "diffreg_plugin.embeddings3d",
+        "diffreg_plugin.embeddings2d3d",
+    ),
 )
 DENOISERS = Registry("denoiser", "diffreg_plugin.denoisers", ("diffreg_plugin.denoisers",))
 ADAPTERS = Registry("adapter", "diffreg_plugin.adapters", ("diffreg_plugin.adapters",))
