@@ -8,6 +8,7 @@ from .eloftr import ELoFTRAdapter
 from .generic import GenericAdapter
 from .kornia_loftr import KorniaLoFTRAdapter, set_train_mode
 from .lepard import LepardAdapter
+from .matr2d3d import Matr2D3DAdapter
 
 __all__ = [
     "Adapter",
@@ -16,6 +17,7 @@ __all__ = [
     "HostCheckError",
     "KorniaLoFTRAdapter",
     "LepardAdapter",
+    "Matr2D3DAdapter",
     "TapData",
     "bind_arguments",
     "set_train_mode",
