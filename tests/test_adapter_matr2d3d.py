@@ -38,7 +38,7 @@ SEED = 3
 def make_head(seed: int = 0, feat: int = FEAT) -> nn.Module:
     torch.manual_seed(seed)
     if HEAD == "cross2d3d":
-        return create_denoiser(HEAD, feat_dim0=feat, feat_dim1=feat, d_model=32, n_layers=2)
+        return create_denoiser(HEAD, feat_dim=feat, feat_dim1=feat, d_model=32, n_layers=2)
     return create_denoiser(HEAD, feat_dim=feat, d_model=32, n_layers=2)  # pragma: no cover
 
 

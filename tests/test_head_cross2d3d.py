@@ -19,7 +19,7 @@ from diffreg_plugin.registry import DENOISERS, EMBEDDINGS
 
 F64 = torch.float64
 EMBEDDING_NAMES = ["lifted_procrustes_fourier", "pnp_fourier"]
-SMALL = dict(feat_dim0=8, feat_dim1=6, d_model=32, n_layers=2, n_heads=2, n_freqs=4)
+SMALL = dict(feat_dim=8, feat_dim1=6, d_model=32, n_layers=2, n_heads=2, n_freqs=4)
 
 
 # ----- helpers ------------------------------------------------------------------------------------
@@ -374,15 +374,15 @@ def test_embedding_condition_errors_name_the_field():
 def test_config_defaults_registry_and_validation():
     cfg = Cross2D3DConfig()
     assert (cfg.d_model, cfg.n_layers, cfg.n_heads) == (96, 6, 4)
-    assert (cfg.feat_dim0, cfg.feat_dim1, cfg.n_freqs) == (256, 256, 10)
+    assert (cfg.feat_dim, cfg.feat_dim1, cfg.n_freqs) == (256, 256, 10)
     assert (cfg.noise, cfg.projection, cfg.dustbin, cfg.embedding) == (
         "gaussian", "sinkhorn", True, "lifted_procrustes_fourier",
     )  # fmt: skip
     assert not cfg.timestep_embedding
     assert Cross2D3DConfig.from_json(cfg.replace(d_model=48).to_json()) == cfg.replace(d_model=48)
     assert DENOISERS.get("cross2d3d") is Cross2D3DDenoiser
-    with pytest.raises(ValueError, match="feat_dim0"):
-        create_denoiser("cross2d3d", feat_dim_0=3)
+    with pytest.raises(ValueError, match="feat_dim"):
+        create_denoiser("cross2d3d", feat_dim=0)
     with pytest.raises(ValueError, match="position_scale"):
         Cross2D3DConfig(position_scale=0.0)
     head = small_head("pnp_fourier", pnp_refine_steps=1, position_scale=2.0)
@@ -512,7 +512,7 @@ def learning_batch(g, B=8, M=16, C=16):
 
 @pytest.mark.parametrize("name", EMBEDDING_NAMES)
 def test_cross2d3d_learns_small_problems(name):
-    head = small_head(name, feat_dim0=16, feat_dim1=16, d_model=32, n_layers=2, n_heads=2)
+    head = small_head(name, feat_dim=16, feat_dim1=16, d_model=32, n_layers=2, n_heads=2)
     g = torch.Generator().manual_seed(0)
     held_out = [learning_batch(g) for _ in range(2)]
     t_eval = torch.tensor([50, 150, 250, 350, 450, 550, 650, 750])

@@ -57,7 +57,7 @@ def small_host(seed: int = 0, **overrides) -> Matr2D3DHost:
 def make_head(seed: int = 0) -> torch.nn.Module:
     torch.manual_seed(seed)
     if HEAD == "cross2d3d":
-        return create_denoiser(HEAD, feat_dim0=32, feat_dim1=32, d_model=32, n_layers=2)
+        return create_denoiser(HEAD, feat_dim=32, feat_dim1=32, d_model=32, n_layers=2)
     return create_denoiser(HEAD, feat_dim=32, d_model=32, n_layers=2)  # pragma: no cover
 
 

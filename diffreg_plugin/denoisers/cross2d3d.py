@@ -20,24 +20,19 @@ score: many superpoints fall outside the image).
 from __future__ import annotations
 
 import dataclasses
-import math
-from typing import Any, Optional
+from typing import Optional
 
-from torch import Tensor, nn
-
-from ..api import DenoiserConfig, MatchingCondition, MatchingMatrixDenoiser, Tokens
-from ..attention import InterleavedTransformer, TimestepEmbedding
-from ..embeddings import build_embedding
 from ..registry import DENOISERS
+from .generic import GenericConfig, GenericDenoiser
 
 __all__ = ["Cross2D3DConfig", "Cross2D3DDenoiser"]
 
 
 @dataclasses.dataclass(frozen=True)
-class Cross2D3DConfig(DenoiserConfig):
+class Cross2D3DConfig(GenericConfig):
     """Options of the ``cross2d3d`` head (the shared ones are documented on ``DenoiserConfig``).
 
-    feat_dim0: width C0 of the point features ``cond.feats0``; feat_dim1: width C1 of the image
+    feat_dim: width C0 of the point features ``cond.feats0``; feat_dim1: width C1 of the image
         features ``cond.feats1``. 2D3D-MATR's coarse features are 256 wide on both sides; the
         two may differ.
     n_freqs: Fourier frequencies of the embeddings' codes (official code: 10).
@@ -60,18 +55,14 @@ class Cross2D3DConfig(DenoiserConfig):
     sinkhorn_iters: int = 10
     dustbin: bool = True
     embedding: str = "lifted_procrustes_fourier"
-    feat_dim0: int = 256
-    feat_dim1: int = 256
+    feat_dim: int = 256
+    feat_dim1: Optional[int] = 256
     n_freqs: int = 10
     position_scale: float = 4.0
     pnp_refine_steps: int = 3
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.feat_dim0 < 1 or self.feat_dim1 < 1:
-            raise ValueError(
-                f"feat_dim0 and feat_dim1 must be >= 1, got {self.feat_dim0}, {self.feat_dim1}"
-            )
         if self.n_freqs < 1 or self.pnp_refine_steps < 0:
             raise ValueError(
                 f"n_freqs must be >= 1 and pnp_refine_steps >= 0, got {self.n_freqs}, "
@@ -82,57 +73,21 @@ class Cross2D3DConfig(DenoiserConfig):
 
 
 @DENOISERS.register("cross2d3d")
-class Cross2D3DDenoiser(MatchingMatrixDenoiser):
+class Cross2D3DDenoiser(GenericDenoiser):
     """Diff-Reg's 2D-3D head: point cloud superpoints (rows) against image superpixels (columns).
 
-    Needs features of widths ``feat_dim0`` / ``feat_dim1`` and, with the built-in embeddings,
-    ``cond.pos0`` (B, M, 3), ``cond.pos1`` (B, N, 2), ``cond.extras["K"]`` and, for the lifted
-    variant, ``cond.extras["depth1"]``. See the module docstring for the stages.
+    The generic network with the 2D-3D warp embeddings. Needs features of widths ``feat_dim`` /
+    ``feat_dim1`` and, with the built-in embeddings, ``cond.pos0`` (B, M, 3), ``cond.pos1``
+    (B, N, 2), ``cond.extras["K"]`` and, for the lifted variant, ``cond.extras["depth1"]``.
+    See the module docstring for the stages.
     """
 
     config_class = Cross2D3DConfig
 
-    def __init__(self, config: Optional[Cross2D3DConfig] = None, **overrides: Any) -> None:
-        super().__init__(config, **overrides)
+    def embedding_defaults(self) -> dict:
         cfg = self.config
-        d = cfg.d_model
-        # Two modalities, two input projections.
-        self.input0 = nn.Sequential(nn.LayerNorm(cfg.feat_dim0), nn.Linear(cfg.feat_dim0, d))
-        self.input1 = nn.Sequential(nn.LayerNorm(cfg.feat_dim1), nn.Linear(cfg.feat_dim1, d))
-        self.feature_dims = (cfg.feat_dim0, cfg.feat_dim1)
-        head_wide = {
+        return {
             "n_freqs": cfg.n_freqs,
             "position_scale": cfg.position_scale,
             "refine_steps": cfg.pnp_refine_steps,
         }
-        self.warp = build_embedding(cfg.embedding, d, cfg.embedding_options, head_wide)
-        self.time = TimestepEmbedding(d) if cfg.timestep_embedding else None
-        self.attention = InterleavedTransformer(d, cfg.n_heads, cfg.n_layers)
-        # Bias-free: a bias only adds row/column constants, which Sinkhorn cancels.
-        self.out0 = nn.Linear(d, d, bias=False)
-        self.out1 = nn.Linear(d, d, bias=False)
-
-    def check_condition(self, cond: MatchingCondition) -> None:
-        """Feature widths, then what the embedding needs (positions, ``K``, ``depth1``)."""
-        super().check_condition(cond)
-        check = getattr(self.warp, "check_condition", None)
-        if callable(check):
-            check(cond)
-
-    def embed(self, p_t: Tensor, t: Tensor, cond: MatchingCondition) -> Tokens:
-        """Feature tokens plus the 2D-3D warp codes of ``p_t`` (B, M, N) (and of ``t`` (B,))."""
-        tokens = Tokens(self.input0(cond.feats0), self.input1(cond.feats1))
-        if self.time is not None:
-            emb = self.time(t)[:, None]
-            tokens = Tokens(tokens.tok0 + emb, tokens.tok1 + emb)
-        return self.warp(p_t, cond, tokens)
-
-    def transformer(self, tokens: Tokens, cond: MatchingCondition) -> Tokens:
-        """Interleaved self/cross attention, standard (no rotary codes)."""
-        tok0, tok1 = self.attention(tokens.tok0, tokens.tok1, cond.mask0, cond.mask1)
-        return Tokens(tok0, tok1)
-
-    def logits(self, tokens: Tokens, cond: MatchingCondition) -> Tensor:
-        """``<W0 f0, W1 f1> / sqrt(d)``, (B, M, N)."""
-        f0, f1 = self.out0(tokens.tok0), self.out1(tokens.tok1)
-        return (f0 @ f1.transpose(1, 2)) / math.sqrt(self.config.d_model)

@@ -67,6 +67,13 @@ class GenericDenoiser(MatchingMatrixDenoiser):
         """Head-wide options handed to the embedding when it accepts them (none here)."""
         return {}
 
+    def check_condition(self, cond: MatchingCondition) -> None:
+        """Feature widths, then the embedding's own ``check_condition`` when it has one."""
+        super().check_condition(cond)
+        check = getattr(self.warp, "check_condition", None)
+        if callable(check):
+            check(cond)
+
     def embed(self, p_t: Tensor, t: Tensor, cond: MatchingCondition) -> Tokens:
         """Feature tokens plus the warp embedding of ``p_t`` (B, M, N) (and of ``t`` (B,))."""
         tokens = Tokens(self.input0(cond.feats0), self.input1(cond.feats1))
