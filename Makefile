@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 		apt-get update -qq && apt-get install -y -qq libusb-1.0-0; fi
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev,bench3d]'
+	$(PY) -m pip install -q -e '.[dev,bench2d,bench3d]'
 	$(PY) -m pip install -q --no-deps 'pyvista>=0.43'
 	touch $(STAMP)
 
