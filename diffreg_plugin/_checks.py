@@ -6,11 +6,26 @@ argument and the expected shape/dtype, so a user never meets a crash deep inside
 
 from __future__ import annotations
 
+import sys
 from typing import Optional, Sequence, Union
 
 import torch
 
 Dim = Union[int, str, None]  # an int fixes a size, a str names a size shared between arguments
+
+
+def is_tracing() -> bool:
+    """True while ``torch.compile`` or ``torch.export`` traces the code.
+
+    Value checks that read tensor data on the host (``bool(x.all())``, ``int(t.min())``) are
+    skipped then: they are data-dependent, which ``torch.export`` cannot trace and
+    ``torch.compile`` splits the graph on. Eager calls always run them.
+    """
+    compiler = getattr(torch, "compiler", None)
+    if compiler is not None and hasattr(compiler, "is_compiling"):
+        return bool(compiler.is_compiling())
+    dynamo = sys.modules.get("torch._dynamo")  # torch < 2.3; never imported here (slow)
+    return bool(dynamo is not None and dynamo.is_compiling())
 
 
 def check_tensor(
@@ -33,7 +48,8 @@ def check_tensor(
         sizes: dict of named sizes shared between several calls (updated in place).
         floating: require a floating point dtype.
         dtype: require exactly this dtype.
-        finite: require all entries finite (no NaN/Inf).
+        finite: require all entries finite (no NaN/Inf); skipped while tracing (see
+            :func:`is_tracing`).
 
     Returns:
         ``x`` unchanged.
@@ -57,7 +73,7 @@ def check_tensor(
         raise ValueError(f"{name}: expected dtype {dtype}, got {x.dtype}")
     if floating and not x.is_floating_point():
         raise ValueError(f"{name}: expected a floating point tensor, got dtype {x.dtype}")
-    if finite and x.numel() > 0 and not bool(torch.isfinite(x).all()):
+    if finite and not is_tracing() and x.numel() > 0 and not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name}: contains NaN or Inf values")
     return x
 

@@ -21,9 +21,10 @@ from typing import Any, ClassVar, Mapping, NamedTuple, Optional
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_mask, check_same_device, check_tensor
+from ._checks import check_mask, check_same_device, check_tensor, is_tracing
 from .config import Config
 from .diffusion import DDIMSampler, NoiseSchedule, q_sample, sample_noise
+from .projections import check_finite
 from .registry import DENOISERS, LOSSES, PROJECTIONS
 
 
@@ -74,7 +75,8 @@ class MatchingCondition:
             if pos is not None and pos.shape[-1] not in (2, 3):
                 raise ValueError(f"{name}: expected (B, L, 2) or (B, L, 3), got {tuple(pos.shape)}")
         if self.prior is not None:
-            check_tensor("prior", self.prior, (B, M, N), floating=True, finite=True)
+            check_tensor("prior", self.prior, (B, M, N), floating=True)
+            check_finite("prior", self.prior)  # (B, M, N): one read, not an elementwise test
 
     @property
     def batch_size(self) -> int:
@@ -273,7 +275,8 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         M = 0 or N = 0 gives empty outputs.
         """
         B, M, N = cond.shape
-        check_tensor("x_t", x_t, (B, M, N), floating=True, finite=True)
+        check_tensor("x_t", x_t, (B, M, N), floating=True)
+        check_finite("x_t", x_t)  # one read instead of an elementwise isfinite
         self._check_timesteps(t, B, x_t.device)
         self.check_condition(cond)
         if M == 0 or N == 0:
@@ -373,7 +376,8 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         B, M, N = cond.shape
         self.check_condition(cond)
         if init is not None:
-            check_tensor("init", init, (B, M, N), floating=True, finite=True)
+            check_tensor("init", init, (B, M, N), floating=True)
+            check_finite("init", init)
             if start_t is None:
                 start_t = self.config.warm_start_t
         sampler = DDIMSampler(self.schedule)
@@ -391,17 +395,33 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
             )  # fmt: skip
         else:
             t0 = timesteps[:1].to(device).expand(B)
+            x0 = init.to(dtype)
+            if not (bool(cond.mask0.all()) and bool(cond.mask1.all())):
+                x0 = x0.masked_fill(~cond.pair_mask, 0.0)
+            # q_sample's x_t, built in the memory of its noise draw (bitwise the same)
             x = q_sample(
-                init.to(dtype).masked_fill(~cond.pair_mask, 0.0), t0, self.config.noise,
-                schedule=self.schedule, generator=generator, rigid_eta=self.config.rigid_eta,
+                x0, t0, self.config.noise, schedule=self.schedule, generator=generator,
+                rigid_eta=self.config.rigid_eta, in_place=True,
             ).x_t  # fmt: skip
+        # Memory: x is ours (fresh noise or q_sample's output), so every step updates it in
+        # place (bitwise equal to the out-of-place step), and the previous estimate is dropped
+        # before the next forward allocates its own: outside the forward's temporaries at most
+        # x and one estimate are alive (plus the trajectory when asked for).
         trajectory = [] if return_trajectory else None
+        estimate = None
+        last = len(timesteps) - 1
+        clean_end = int(sampler.prev_timesteps[last]) < 0
         for index in range(len(timesteps)):
             t = timesteps[index : index + 1].to(device).expand(B)
+            estimate = None
             estimate = self(x, t, cond).matrix
-            x = sampler.step(estimate, index, x, eta=eta, generator=generator).prev_sample
             if trajectory is not None:
                 trajectory.append(estimate)
+            if index == last and clean_end:
+                break  # that step's sample is the estimate itself; no noise is drawn either
+            x = sampler.step(
+                estimate, index, x, eta=eta, generator=generator, in_place=True
+            ).prev_sample
         return SampleOutput(estimate, timesteps, trajectory)
 
     def _check_timesteps(self, t: Tensor, batch: int, device: torch.device) -> None:
@@ -409,7 +429,8 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         if t.device != device:
             raise ValueError(f"t: expected device {device}, got {t.device}")
         T = self.config.num_timesteps
-        if t.numel() and (int(t.min()) < 0 or int(t.max()) >= T):
+        # a data-dependent check: skipped while torch.export/compile trace (is_tracing)
+        if not is_tracing() and t.numel() and (int(t.min()) < 0 or int(t.max()) >= T):
             raise ValueError(
                 f"t: timesteps must lie in [0, {T}), got [{int(t.min())}, {int(t.max())}]"
             )

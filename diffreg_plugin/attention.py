@@ -10,6 +10,8 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
+from ._checks import is_tracing
+
 
 def rotate_half(x: Tensor) -> Tensor:
     """Rotate interleaved pairs: (x0, x1) -> (-x1, x0) along the last dim (even size)."""
@@ -38,8 +40,9 @@ def _key_mask(key_mask: Optional[Tensor]) -> Optional[Tensor]:
 
     An item without any valid key attends to all keys instead: SDPA would return NaN for it;
     its outputs are never used because every matrix entry of such an item is masked.
+    While torch.export/compile trace, the mask is always kept (the all-valid test reads data).
     """
-    if key_mask is None or bool(key_mask.all()):
+    if key_mask is None or (not is_tracing() and bool(key_mask.all())):
         return None
     key_mask = key_mask | ~key_mask.any(dim=1, keepdim=True)
     return key_mask[:, None, None, :]

@@ -1,9 +1,14 @@
-"""The ``diffreg`` command line: list plug-ins, run the operator benchmark and the demo.
+"""The ``diffreg`` command line: list plug-ins, run the benchmarks, the demo and registration.
 
 ``diffreg plugins`` lists every registry's names with the distribution providing each;
-``diffreg bench-ops`` and ``diffreg demo`` hand their parsed options to
-``diffreg_plugin.bench.ops.main`` and ``diffreg_plugin.bench.demo.main``. Heavy modules (torch,
-the built-ins) are imported inside the subcommands, so ``diffreg --help`` stays fast.
+``diffreg bench-ops``, ``diffreg bench-scale`` and ``diffreg demo`` hand their parsed options to
+``diffreg_plugin.bench.ops.main``, ``diffreg_plugin.bench.scale.main`` and
+``diffreg_plugin.bench.demo.main``; ``diffreg bench TASK``
+runs ``rigid3d`` / ``nonrigid3d`` (``diffreg_plugin.bench.registration3d.main``) or the
+synthetic ``permutation`` problem (``diffreg_plugin.bench.demo.main_permutation``);
+``diffreg register SRC TGT`` registers two point cloud files with the shipped weights
+(``diffreg_plugin.bench.registration3d.main_register``). Heavy modules (torch, the built-ins)
+are imported inside the subcommands, so ``diffreg --help`` stays fast.
 """
 
 from __future__ import annotations
@@ -49,7 +54,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``diffreg`` (subcommands ``plugins``, ``bench-ops``, ``demo``)."""
+    """The argument parser of ``diffreg`` (``plugins``, ``bench``, ``bench-ops``, ``demo``,
+    ``register``)."""
     parser = argparse.ArgumentParser(
         prog=PROG,
         description="Diff-Reg denoising heads over matching matrices for existing matchers.",
@@ -93,6 +99,47 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.set_defaults(handler=_cmd_bench_ops)
 
+    scale = commands.add_parser(
+        "bench-scale",
+        help="benchmark speed, memory and scale of the heads at Efficient-LoFTR scale",
+        description="Host alone vs host + head (image2d, generic; 1/2/4 steps, from noise and "
+        "warm started) at 640x480 (4800 coarse cells), the stages of one step, Sinkhorn vs POT, "
+        "peak memory of sample() per size; tables on stdout, JSON to --out.",
+    )
+    scale.add_argument("--quick", action="store_true", help="tiny sizes, for a smoke test")
+    scale.add_argument(
+        "--repeats",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="interleaved timing rounds (default: 3; 2 with --quick)",
+    )
+    scale.add_argument(
+        "--threads", type=_positive_int, default=None, metavar="N", help="torch intra-op threads"
+    )
+    scale.add_argument(
+        "--host",
+        choices=("auto", "reference", "standin"),
+        default="auto",
+        help="the ELoFTR-style reference host, or the stand-in of its cost (default: auto)",
+    )
+    scale.add_argument(
+        "--parts",
+        nargs="+",
+        choices=("overhead", "stages", "sinkhorn", "memory", "accuracy"),
+        default=None,
+        metavar="PART",
+        help="run only these parts: overhead stages sinkhorn memory accuracy (default: all)",
+    )
+    scale.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/bench_scale.json"),
+        metavar="PATH",
+        help="JSON result file (default: results/bench_scale.json)",
+    )
+    scale.set_defaults(handler=_cmd_bench_scale)
+
     demo = commands.add_parser(
         "demo",
         help="run the end-to-end demo",
@@ -108,6 +155,83 @@ def build_parser() -> argparse.ArgumentParser:
         help="output folder (default: results/)",
     )
     demo.set_defaults(handler=_cmd_demo)
+
+    task = commands.add_parser(
+        "bench",
+        help="run a benchmark: rigid3d, nonrigid3d (3D registration) or permutation",
+        description="Run a benchmark and write its JSON result and PNG figure to a folder. "
+        "rigid3d / nonrigid3d: a Lepard-style host alone, with the Diff-Reg head (backbone, "
+        "steps=1, steps=k, warm start) and a classical baseline, on 3DMatch/3DLoMatch-like or "
+        "4DMatch/4DLoMatch-like pairs. permutation: the synthetic permutation problem. "
+        "cross2d3d: 2D-3D registration (2D3D-MATR-style host, Diff-Reg heads, SIFT + PnP) on the "
+        "real Middlebury motorcycle pair.",
+    )
+    task.add_argument(
+        "task", choices=("rigid3d", "nonrigid3d", "permutation", "cross2d3d"), help="benchmark"
+    )
+    task.add_argument("--quick", action="store_true", help="tiny sizes and 1 seed, for CI")
+    task.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="S",
+        help="training seeds (default: 0 with --quick, else 0 1; permutation uses the first)",
+    )
+    task.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results"),
+        metavar="DIR",
+        help="output folder (default: results/)",
+    )
+    task.add_argument("--no-progress", action="store_true", help="no progress bars")
+    task.add_argument(
+        "--save-models",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="rigid3d/nonrigid3d: save the first seed's models to DIR/<task>.pt",
+    )
+    task.set_defaults(handler=_cmd_bench)
+
+    register = commands.add_parser(
+        "register",
+        help="register two point cloud files with the shipped (or given) weights",
+        description="Register SRC onto TGT (PLY, OBJ, OFF, STL, XYZ/TXT/PTS/CSV or NPY) with a "
+        "Lepard-style host and its Diff-Reg head; print the transform (or a flow summary) and "
+        "the number of correspondences. Exit status 1 when no transform could be determined "
+        "(e.g. no overlap), 2 on bad input.",
+    )
+    register.add_argument("src", type=Path, help="source point cloud or mesh file")
+    register.add_argument("tgt", type=Path, help="target point cloud or mesh file")
+    register.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="a local checkpoint with 'host' and 'head' (default: the shipped weights)",
+    )
+    register.add_argument("--nonrigid", action="store_true", help="estimate a per-point flow")
+    register.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help=".npz (arrays) or .txt (rigid: '# T' transform rows, then 'sx sy sz tx ty tz "
+        "score inlier' per correspondence; non-rigid: 'fx fy fz' per source point)",
+    )
+    register.add_argument(
+        "--steps", type=_positive_int, default=None, metavar="K", help="sampling steps"
+    )
+    register.add_argument(
+        "--warm", action="store_true", help="warm-start from the host's matrix (fewer steps)"
+    )
+    register.add_argument(
+        "--no-icp", action="store_true", help="rigid: keep the RANSAC pose (no ICP refinement)"
+    )
+    register.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    register.set_defaults(handler=_cmd_register)
     return parser
 
 
@@ -149,8 +273,28 @@ def _cmd_bench_ops(args: argparse.Namespace) -> Any:
     return EXIT_ERROR if run is None else run(args)
 
 
+def _cmd_bench_scale(args: argparse.Namespace) -> Any:
+    run = _lazy_main("diffreg_plugin.bench.scale", "bench-scale")
+    return EXIT_ERROR if run is None else run(args)
+
+
 def _cmd_demo(args: argparse.Namespace) -> Any:
     run = _lazy_main("diffreg_plugin.bench.demo", "demo")
+    return EXIT_ERROR if run is None else run(args)
+
+
+def _cmd_bench(args: argparse.Namespace) -> Any:
+    if args.task == "permutation":
+        run = _lazy_main("diffreg_plugin.bench.demo", "bench permutation", "main_permutation")
+    elif args.task == "cross2d3d":
+        run = _lazy_main("diffreg_plugin.bench.registration2d3d", "bench cross2d3d")
+    else:
+        run = _lazy_main("diffreg_plugin.bench.registration3d", f"bench {args.task}")
+    return EXIT_ERROR if run is None else run(args)
+
+
+def _cmd_register(args: argparse.Namespace) -> Any:
+    run = _lazy_main("diffreg_plugin.bench.registration3d", "register", "main_register")
     return EXIT_ERROR if run is None else run(args)
 
 
@@ -184,10 +328,12 @@ def _print_table(
             out.write(f"  {name:<{width}}  {dist}{status}\n")
 
 
-def _lazy_main(module: str, command: str) -> Optional[Callable[[argparse.Namespace], Any]]:
-    """``module.main``, imported now; None (after an error message) if the module is absent."""
+def _lazy_main(
+    module: str, command: str, attr: str = "main"
+) -> Optional[Callable[[argparse.Namespace], Any]]:
+    """``module.<attr>``, imported now; None (after an error message) if the module is absent."""
     try:
-        return importlib.import_module(module).main
+        return getattr(importlib.import_module(module), attr)
     except ModuleNotFoundError as exc:
         if exc.name != module:  # a missing dependency of the module is a real error
             raise

@@ -21,7 +21,7 @@ from typing import NamedTuple, Optional, Sequence, Union
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_tensor
+from ._checks import check_tensor, is_tracing
 
 SCHEDULES = ("cosine", "linear")
 NOISE_MODELS = ("gaussian", "rigid")
@@ -123,7 +123,8 @@ class NoiseSchedule(nn.Module):
             raise TypeError(f"t: expected an int64 tensor (B,), got {type(t).__name__}")
         check_tensor("t", t, (None,) * t.dim(), dtype=torch.int64)
         T = self.num_timesteps
-        if t.numel() and (int(t.min()) < -1 or int(t.max()) >= T):
+        # a data-dependent check: skipped while torch.export/compile trace (is_tracing)
+        if not is_tracing() and t.numel() and (int(t.min()) < -1 or int(t.max()) >= T):
             raise ValueError(
                 f"t: timesteps must lie in [-1, {T}), got [{int(t.min())}, {int(t.max())}]"
             )
@@ -215,6 +216,7 @@ def q_sample(
     noise: Optional[Tensor] = None,
     generator: Optional[torch.Generator] = None,
     rigid_eta: float = 1.5,
+    in_place: bool = False,
 ) -> QSample:
     """Forward diffusion ``x_t = sqrt(ab_t) x0 + sqrt(1 - ab_t) noise``, one t per item.
 
@@ -226,6 +228,9 @@ def q_sample(
         noise: noise to use as is, same shape as ``x0``; drawn when None.
         generator: random generator for the noise (the global RNG is untouched when given).
         rigid_eta: eta of the rigid noise model.
+        in_place: build ``x_t`` in the memory of the noise it draws (one full-size temporary
+            instead of three; bitwise the same ``x_t``); the returned ``noise`` is then that
+            memory, i.e. ``x_t`` itself. Only with ``noise=None`` and without autograd.
 
     Returns:
         QSample(x_t, noise), both shaped like ``x0`` with ``x0``'s dtype (``noise`` as given).
@@ -244,8 +249,10 @@ def q_sample(
     check_tensor("t", t, (B,), dtype=torch.int64)
     if t.device != x0.device:
         raise ValueError(f"t: expected device {x0.device} (that of x0), got {t.device}")
-    if t.numel() and (int(t.min()) < 0 or int(t.max()) >= T):
+    if not is_tracing() and t.numel() and (int(t.min()) < 0 or int(t.max()) >= T):
         raise ValueError(f"t: timesteps must lie in [0, {T}), got [{int(t.min())}, {int(t.max())}]")
+    if in_place and noise is not None:
+        raise ValueError("q_sample: in_place=True draws the noise itself; pass noise=None")
     if noise is None:
         noise = sample_noise(
             x0.shape, noise_model, generator=generator, device=x0.device, dtype=x0.dtype,
@@ -259,6 +266,9 @@ def q_sample(
     view = (B,) + (1,) * (x0.dim() - 1)
     c0 = ab.sqrt().to(x0.dtype).view(view)
     c1 = (1 - ab).sqrt().to(x0.dtype).view(view)
+    if in_place:  # (c1 noise) + (c0 x0): the same products and sum, in the noise's memory
+        x_t = noise.mul_(c1).add_(c0 * x0)
+        return QSample(x_t, x_t)
     x_t = c0 * x0 + c1 * noise.to(x0.dtype)
     return QSample(x_t, noise)
 
@@ -411,6 +421,7 @@ class DDIMSampler:
         eta: float = 0.0,
         generator: Optional[torch.Generator] = None,
         variance_noise: Optional[Tensor] = None,
+        in_place: bool = False,
     ) -> StepOutput:
         """One reverse step from ``timesteps[index]`` to ``prev_timesteps[index]``.
 
@@ -423,6 +434,10 @@ class DDIMSampler:
                 device than ``x_t``.
             variance_noise: z to use instead of drawing it, same shape as ``x_t``; zeros give the
                 official code's update (its noise term is commented out).
+            in_place: write ``prev_sample`` into ``x_t``'s memory (``x_t`` is overwritten and
+                returned) instead of allocating: two fewer full-size temporaries. Bitwise equal
+                to the out-of-place step (the same operations in the same order). For a sampling
+                loop that owns ``x_t``; not for a tensor that autograd needs.
 
         Returns:
             StepOutput(prev_sample, x0_pred), in ``x_t``'s dtype. When the step ends at the clean
@@ -449,14 +464,20 @@ class DDIMSampler:
         x0 = x0_pred.to(x_t.dtype)
         if int(self.prev_timesteps[index]) < 0:
             # At the clean end the sample is the estimate itself; no arithmetic, so bitwise.
-            return StepOutput(x0.clone(), x0_pred)
-        prev = c_x0 * x0 + c_xt * x_t
+            return StepOutput(x_t.copy_(x0) if in_place else x0.clone(), x0_pred)
+        if in_place:
+            # (c_x0 x0) + (c_xt x_t), as below: products and sum commute bitwise; no fused
+            # multiply-add (add_ with alpha may fuse and round differently).
+            prev = x_t.mul_(c_xt).add_(x0 * c_x0)
+        else:
+            prev = c_x0 * x0 + c_xt * x_t
         if sigma > 0:
             if variance_noise is None:
                 z = sample_noise(
                     x_t.shape, "gaussian", generator=generator, device=x_t.device, dtype=x_t.dtype
                 )
+                z = z.mul_(sigma) if in_place else sigma * z  # a fresh draw: ours to scale
             else:
-                z = variance_noise.to(x_t.dtype)
-            prev = prev + sigma * z
+                z = sigma * variance_noise.to(x_t.dtype)
+            prev = prev.add_(z) if in_place else prev + z
         return StepOutput(prev, x0_pred)

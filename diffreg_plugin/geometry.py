@@ -14,7 +14,7 @@ from typing import ContextManager, NamedTuple, Optional
 import torch
 from torch import Tensor
 
-from ._checks import check_mask, check_same_device, check_tensor
+from ._checks import check_mask, check_same_device, check_tensor, is_tracing
 
 __all__ = [
     "Matches",
@@ -177,7 +177,8 @@ def weighted_procrustes(
     checks = [~torch.isfinite(src).all(), ~torch.isfinite(tgt).all()]
     if weights is not None:
         checks.append((~torch.isfinite(weights) | (weights < 0)).any())
-    if src.numel() and bool(torch.stack(checks).any()):
+    # skipped while torch.export/compile trace: the test reads data (see _checks.is_tracing)
+    if src.numel() and not is_tracing() and bool(torch.stack(checks).any()):
         for name, x in (("src", src), ("tgt", tgt)):
             if not bool(torch.isfinite(x).all()):
                 raise ValueError(f"{name}: contains NaN or Inf values")

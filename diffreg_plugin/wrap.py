@@ -271,7 +271,9 @@ def get_state(host: nn.Module) -> WrapState:
 def pop_diffusion_loss(host: nn.Module) -> Optional[Tensor]:
     """Take the pending diffusion loss (unweighted, scalar with graph) of the latest forward.
 
-    Returns None when nothing is pending (evaluation, no ground truth, already taken).
+    Returns None when nothing is pending (evaluation, no ground truth, already taken). Under
+    ``torch.distributed`` a training batch without ground truth leaves a zero connected to every
+    head parameter instead (so DDP sees a gradient for each; see docs/SCALING.md).
     """
     state = _require_state(host, "pop_diffusion_loss")
     loss, state.pending_loss = state.pending_loss, None
@@ -331,6 +333,8 @@ class _TapHook:
             return None
         tap = state.adapter.extract(module, args, kwargs, output)
         if tap is None:
+            if training and _distributed():
+                self._no_loss()
             return None
         if not isinstance(tap, TapData):
             raise TypeError(
@@ -345,9 +349,8 @@ class _TapHook:
     def _train(self, tap: TapData) -> None:
         state = self.state
         inside = state._depth > 0
-        if tap.target is None:  # e.g. a batch without ground truth: no loss, nothing pending
-            if not inside:
-                state.pending_loss = None
+        if tap.target is None:  # e.g. a batch without ground truth: no diffusion loss
+            self._no_loss()
             return
         device = tap.cond.device
         with _keep_global_rng(device):
@@ -361,6 +364,17 @@ class _TapHook:
         state.pending_loss = loss
         state.last_loss = loss.detach()
         state.adapter.report(tap, out.loss)
+
+    def _no_loss(self) -> None:
+        """A training call without a diffusion loss: nothing pending in a single process.
+
+        Under ``torch.distributed`` the pending loss is a zero connected to every head
+        parameter instead: DDP with ``find_unused_parameters=False`` needs a gradient for each
+        parameter on every rank (a rank without one would fail or hang in the all-reduce).
+        """
+        state = self.state
+        if state._depth == 0 or state.pending_loss is None:
+            state.pending_loss = _connected_zero(state.head) if _distributed() else None
 
     def _evaluate(self, tap, module, args, kwargs, output, mode) -> Any:
         state = self.state
@@ -510,6 +524,19 @@ def _same_device(a: torch.device, b: torch.device) -> bool:
     # "cuda" and "cuda:0" may name one device; treat a missing index as a match rather than
     # re-seeding the generator (which would repeat the noise) on every call
     return a.type == b.type and (a.index is None or b.index is None or a.index == b.index)
+
+
+def _distributed() -> bool:
+    """Whether a torch.distributed process group is running (read only, nothing is set)."""
+    return torch.distributed.is_available() and torch.distributed.is_initialized()
+
+
+def _connected_zero(head: nn.Module) -> Tensor:
+    """A scalar 0 whose graph reaches every trainable head parameter (zero gradients)."""
+    params = [p for p in head.parameters() if p.requires_grad]
+    device = _module_device(head)
+    zero = torch.zeros((), device=device if device is not None else "cpu")
+    return sum((p.sum() * 0.0 for p in params), zero)
 
 
 def _keep_global_rng(device: torch.device):

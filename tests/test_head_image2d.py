@@ -381,7 +381,7 @@ def test_empty_side_returns_empty():
     assert out.matrix.shape == (2, 0, 12)
     loss = head.training_loss(cond, torch.zeros(2, 0, 12)).loss
     loss.backward()
-    assert float(loss) == 0.0
+    assert float(loss.detach()) == 0.0
 
 
 # ----- learning -----------------------------------------------------------------------------------

@@ -1,16 +1,46 @@
-"""`diffreg demo`: train the generic head on the synthetic permutation problem; print the table."""
+"""`diffreg demo`: register bundled 3D example pairs with the shipped host + Diff-Reg head.
+
+For each task (rigid, non-rigid) the demo loads the shipped weights
+(``diffreg_plugin/weights/<task>.pt``, written by
+:mod:`diffreg_plugin.bench.train_demo_weights`: a Lepard-style host trained alone, the same
+host trained jointly with the head, and the head), builds example pairs from meshes that no
+model saw in training (fixed seeds), and prints the benchmark's table on them: host alone,
+Diff-Reg(backbone), Diff-Reg(steps=1), Diff-Reg(steps=k), the warm start, and the classical
+baseline. Nothing is trained. It writes ``demo_3d.json`` (every number),
+``demo_correspondences.png`` (the matches of host alone and of the head on one pair per task)
+and ``demo_trajectory_<task>.png`` (the matching matrix over the sampling steps, rows and
+columns in ground-truth order, so that a converging matrix lights up the diagonal).
+
+With only a few example pairs and one seed, the table illustrates the pipeline; the
+benchmark (``diffreg bench rigid3d|nonrigid3d``) gives the numbers with seeds and spreads.
+
+``diffreg bench permutation`` runs the former demo: the generic head on a synthetic
+permutation problem (:func:`main_permutation`).
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
+from typing import Any, Dict, List
+
+import numpy as np
+import torch
 
 from . import permutation
 
+# Example pairs per test preset (two presets per task); quick mode uses fewer.
+EXAMPLES = 4
+EXAMPLES_QUICK = 2
+# Seeds of the example pairs: distinct from the benchmark's training (data_seed) and test
+# (data_seed + 1000 + k) pairs.
+EXAMPLE_SEED = 5000
+
 
 def format_table(rows: dict[str, dict[str, float]]) -> str:
-    """Render the result rows as a plain-text table."""
+    """Render the permutation problem's result rows as a plain-text table."""
     width = max(len(name) for name in rows)
     lines = [f"{'row':<{width}}  accuracy  ms/item", f"{'-' * width}  --------  -------"]
     for name, row in rows.items():
@@ -18,8 +48,11 @@ def format_table(rows: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
-def main(args: argparse.Namespace) -> int:
-    result = permutation.run(quick=args.quick, seed=args.seed)
+def main_permutation(args: argparse.Namespace) -> int:
+    """``diffreg bench permutation``: the generic head on the synthetic permutation problem."""
+    seeds = getattr(args, "seeds", None)
+    seed = seeds[0] if seeds else getattr(args, "seed", 0)
+    result = permutation.run(quick=args.quick, seed=seed)
     losses = result["losses"]
     k = max(1, len(losses) // 10)
     first, last = sum(losses[:k]) / k, sum(losses[-k:]) / k
@@ -28,11 +61,179 @@ def main(args: argparse.Namespace) -> int:
         f"{result['train_steps']} training steps in {result['train_seconds']:.1f} s, "
         f"loss {first:.4f} -> {last:.4f} (mean of first/last {k} steps)"
     )
-    print(f"Row accuracy on a held-out batch of 64 items (seed {args.seed}):")
+    print(f"Row accuracy on a held-out batch of 64 items (seed {seed}):")
     print(format_table(result["rows"]))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    path = out / "demo_permutation.json"
-    path.write_text(json.dumps({"seed": args.seed, "quick": args.quick, **result}, indent=1))
+    path = out / "bench_permutation.json"
+    path.write_text(json.dumps({"seed": seed, "quick": args.quick, **result}, indent=1))
     print(f"wrote {path}")
     return 0
+
+
+def example_pairs(task: str, cfg: Any, count: int) -> Dict[str, List[Any]]:
+    """Example pairs per test preset, from the held-out meshes, with fixed seeds."""
+    from . import data3d, registration3d
+
+    _, test_ids = registration3d._meshes(cfg.data_seed)
+    maker = data3d.make_rigid_pairs if task == "rigid3d" else data3d.make_nonrigid_pairs
+    return {
+        name: maker(test_ids, count, preset, cfg.points, seed=EXAMPLE_SEED + k)
+        for k, (name, preset) in enumerate(registration3d.TASKS[task])
+    }
+
+
+def _gt_matrix(batch: dict) -> np.ndarray:
+    from ..adapters.lepard import coarse_matches_to_matrix
+
+    M, N = batch["s_pcd"].shape[1], batch["t_pcd"].shape[1]
+    return coarse_matches_to_matrix(batch["coarse_matches"], 1, M, N)[0].float().numpy()
+
+
+def _views(task: str, modules: dict, cfg: Any, pair: Any, batch: dict, seed: int) -> dict:
+    """Host-alone and head matches on one pair, and the head's trajectory from noise."""
+    from ..wrap import get_state, unwrap, wrap
+    from . import registration3d as r3d
+
+    host_alone, host, head = modules["host_alone"], modules["host"], modules["head"]
+    with torch.no_grad():
+        alone = host_alone(dict(batch))
+        own = host(dict(batch))
+    wrap(host, "lepard", head, eval_mode="replace", num_steps=cfg.steps,
+         sample_kwargs={"return_trajectory": True}, seed=seed, threshold=cfg.threshold)  # fmt: skip
+    try:
+        with torch.no_grad():
+            refined = host(dict(batch))
+        sample = get_state(host).last_sample
+    finally:
+        unwrap(host)
+    gt = _gt_matrix(batch)
+
+    def matches(conf: torch.Tensor, data: dict, label: str) -> dict:
+        src_c, tgt_c, index = r3d.read_matches(conf, data, cfg.threshold)
+        if task == "rigid3d":
+            R, t = torch.from_numpy(pair.R).double(), torch.from_numpy(pair.t).double()
+            true = src_c.double() @ R.T + t
+        else:
+            s_idx = batch["src_superpoint_index"][0, index[:, 0]]
+            true = torch.from_numpy(pair.src + pair.flow).double()[s_idx]
+        correct = (true - tgt_c.double()).norm(dim=-1) < r3d.thresholds(task)["ir"]
+        return {"src": pair.src, "tgt": pair.tgt, "src_match": src_c.numpy(),
+                "tgt_match": tgt_c.numpy(), "correct": correct.numpy(), "title": label}  # fmt: skip
+
+    steps = []
+    for k, estimate in enumerate(sample.trajectory):
+        src_c, _, index = r3d.read_matches(estimate, batch, cfg.threshold)
+        hits = int(gt[index[:, 0].numpy(), index[:, 1].numpy()].sum()) if len(index) else 0
+        steps.append({"step": k + 1, "t": int(sample.timesteps[k]), "matches": len(index),
+                      "gt_matches_found": hits, "gt_matches": int(gt.sum())})  # fmt: skip
+    labels = r3d.row_labels(task, cfg)
+    return {
+        "panels": [
+            matches(alone["conf_matrix_pred"], alone, f"{task}: {labels['host']}"),
+            matches(refined["conf_matrix_pred"], refined, f"{task}: {labels['stepsk']}"),
+        ],
+        "matrices": [own["conf_matrix_pred"][0].numpy()]
+        + [m[0].numpy() for m in sample.trajectory],
+        "titles": ["host (joint) matrix"]
+        + [f"step {k + 1} (t={int(t)})" for k, t in enumerate(sample.timesteps)],
+        "gt": gt,
+        "steps": steps,
+    }
+
+
+def main(args: argparse.Namespace) -> int:
+    """``diffreg demo``: the 3D demo with the shipped weights (see the module docstring)."""
+    from . import registration3d as r3d
+
+    start = time.perf_counter()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    count = EXAMPLES_QUICK if args.quick else EXAMPLES
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)  # small tensors: a second thread only waits (restored below)
+    report: Dict[str, Any] = {"seed": args.seed, "quick": args.quick, "tasks": {}}
+    panels: List[dict] = []
+    try:
+        for task in ("rigid3d", "nonrigid3d"):
+            modules, cfg, metadata = r3d.load_pipeline(task)
+            sets = example_pairs(task, cfg, count)
+            batches = {name: [r3d.lepard_batch(p, cfg) for p in ps] for name, ps in sets.items()}
+            rows = r3d.ROWS if not args.quick else tuple(r for r in r3d.ROWS if r != "baseline")
+            result = {
+                "task": task, "quick": args.quick, "seeds": [args.seed], "config": cfg.to_dict(),
+                "thresholds": r3d.thresholds(task), "labels": r3d.row_labels(task, cfg),
+                "data": {"train_pairs": cfg.train_pairs}, "sets": {},
+                "training": metadata.get("training_record", []),
+                "weights": {k: v for k, v in metadata.items() if k != "config"},
+            }  # fmt: skip
+            for name, pairs in sets.items():
+                per_pair = r3d.evaluate_rows(
+                    task, modules["host_alone"], modules["host"], modules["head"], pairs,
+                    batches[name], cfg, args.seed, rows=rows,
+                )  # fmt: skip
+                result["sets"][name] = {
+                    "pairs": len(pairs),
+                    "overlap_mean": float(np.mean([p.overlap for p in pairs])),
+                    "rows": {
+                        row: {"label": result["labels"][row], **r3d._summary(
+                            [r3d._aggregate(task, per_pair[row])]), "per_pair": per_pair[row]}
+                        for row in rows
+                    },
+                }  # fmt: skip
+            first = next(iter(sets))
+            views = _views(task, modules, cfg, sets[first][0], batches[first][0], args.seed)
+            panels += views["panels"]
+            result["trajectory"] = views["steps"]
+            result["ordering"] = r3d.ordering(result)
+            result["wall_clock_s"] = time.perf_counter() - start
+            print(r3d.format_table(result, rows=rows, title=f"demo, {task} (example pairs)"))
+            print("sampling trajectory on the first pair: " + ", ".join(
+                f"step {s['step']}: {s['gt_matches_found']}/{s['gt_matches']} GT matches "
+                f"({s['matches']} read out)" for s in views["steps"]
+            ))  # fmt: skip
+            print()
+            report["tasks"][task] = result
+            try:
+                from . import figures
+
+                chosen = _subset(len(views["matrices"]) - 1, 6)
+                figures.trajectory(
+                    [views["matrices"][0]] + [views["matrices"][k + 1] for k in chosen],
+                    [views["titles"][0]] + [views["titles"][k + 1] for k in chosen],
+                    views["gt"],
+                    out / f"demo_trajectory_{task}.png",
+                    title=f"{task}: the head's estimate over {cfg.steps} sampling steps from "
+                    "noise (rows/columns in ground-truth order)",
+                )
+            except ImportError as err:
+                print(f"no figure: {err}")
+    finally:
+        torch.set_num_threads(previous)
+    report["wall_clock_s"] = time.perf_counter() - start
+    path = out / "demo_3d.json"
+    path.write_text(json.dumps(r3d._jsonable(report), indent=1))
+    written = [path]
+    try:
+        from . import figures
+
+        written.append(
+            figures.correspondences(
+                panels,
+                out / "demo_correspondences.png",
+                title="matches on held-out example pairs (green: correct under the ground truth)",
+            )  # fmt: skip
+        )
+        written += [out / f"demo_trajectory_{task}.png" for task in report["tasks"]]
+    except ImportError as err:
+        print(f"no figure: {err}")
+    print(f"demo finished in {report['wall_clock_s']:.0f} s; wrote "
+          + ", ".join(str(p) for p in written))  # fmt: skip
+    return 0
+
+
+def _subset(n: int, most: int) -> List[int]:
+    """At most ``most`` indices of range(n), evenly spread, always the first and the last."""
+    if n <= most:
+        return list(range(n))
+    return sorted({int(round(x)) for x in np.linspace(0, n - 1, most)})

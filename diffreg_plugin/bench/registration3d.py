@@ -1,0 +1,1370 @@
+"""The 3D registration benchmark: a Lepard-style host alone, with the Diff-Reg head, and a classic.
+
+``run("rigid3d")`` (3DMatch-like and 3DLoMatch-like test sets) and ``run("nonrigid3d")``
+(4DMatch-like and 4DLoMatch-like) measure, in one run, on the same data and with the same
+training budget and seeds for every learned row:
+
+=====================  ==================================================================
+row                    what it is
+=====================  ==================================================================
+host alone             :class:`~diffreg_plugin.bench.lepard_host.LepardHost` trained with
+                       its own loss only
+Diff-Reg(backbone)     the same host (same initial weights, same batches) trained jointly
+                       with the diffusion head (``wrap(host, "lepard", head,
+                       loss_module=loss)``, shadow train mode, loss weight 1); its own
+                       coarse matrix read out as for the host
+Diff-Reg(steps=1)      that host with the head sampling from noise, 1 step (eval mode
+                       "replace": the refined matrix is what the host returns)
+Diff-Reg(steps=k)      the same with k steps
+Diff-Reg(warm ...)     the head warm-started from the host's own matrix noised to t
+                       (``sample_kwargs={"init": "prior", "start_t": t}``), a few steps
+classical baseline     rigid: FPFH + RANSAC + ICP (Open3D); non-rigid: CPD (pycpd)
+=====================  ==================================================================
+
+Data (:mod:`~diffreg_plugin.bench.data3d`): shapes split by mesh (no test shape is seen in
+training; near-symmetric shapes are left out); every length is in object diameters (= 1). The
+training pairs and the test pairs are fixed by ``data_seed``; the seeds vary the initial
+weights, the batch order and the diffusion noise (host alone and joint training of one seed
+start from the same host weights and see the same batches).
+
+Read-out (the same for every learned row): matches are the mutual maxima of the matrix above
+``threshold`` (:func:`~diffreg_plugin.geometry.extract_matches`), between the coarse
+superpoints. Rigid pose: :func:`ransac_procrustes` over those matches (3-point hypotheses, a
+weighted-Procrustes refit on the inliers). Non-rigid flow: each point's flow blended from its 3
+nearest matched source superpoints (inverse distance, :func:`interpolate_flow`).
+
+Metrics and thresholds (object diameter = 1; stated in every result as ``thresholds``):
+
+- rigid: IR = fraction of matches within 0.1 under the ground truth (3DMatch: 0.1 m with the
+  same 0.06 coarse ground-truth radius as here); FMR = fraction of pairs with IR > 0.05; RR =
+  fraction of pairs whose pose has an RMSE over the clean source points below 0.1 (3DMatch's
+  0.2 m is 5-7 % of a fragment's extent and about 3 coarse radii; 0.1 is 10 % of the object);
+  RRE (degrees) and RTE: medians over all pairs;
+- non-rigid: 4DMatch's thresholds times 2.5 (= our coarse ground-truth radius 0.06 over
+  4DMatch's 0.024 m): IR within 0.1 of the true target; NFMR with 3 anchors, radius 0.25,
+  recovery within 0.1 (at the full-resolution ground-truth correspondences); EPE / AccS (0.0625
+  or 2.5 %) / AccR (0.125 or 5 %) / Outlier (0.75 or 30 %) of the interpolated flow at those
+  points.
+
+Time per pair is the median wall time of one pair (batch 1) from the host forward to the pose
+(or flow), so the learned rows include the host. The training wall-clock of host alone and of
+joint training is reported per seed, and, since a shared machine's load drifts over minutes,
+also the cost of one training step of each, timed in alternation (``step_seconds``). Timings on
+a shared CPU are noisy: compare ratios within one run. The classical baseline has nothing to
+train and runs once (with the first seed).
+
+``diffreg bench rigid3d|nonrigid3d [--quick] [--seeds 0 1] [--out DIR]`` runs it from the
+command line and writes ``registration3d_<task>[_quick].json`` and ``.png``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .. import metrics
+from ..api import MatchingMatrixDenoiser, create_denoiser
+from ..config import Config
+from ..geometry import extract_matches, weighted_procrustes
+from ..wrap import unwrap, wrap
+from . import data3d
+from .lepard_host import LepardHost, LepardHostLoss, make_lepard_batch
+
+__all__ = [
+    "ROWS",
+    "TASKS",
+    "Registration3DConfig",
+    "build_head",
+    "build_host",
+    "collate",
+    "format_table",
+    "interpolate_flow",
+    "lepard_batch",
+    "main",
+    "make_test_sets",
+    "make_train_pairs",
+    "ransac_procrustes",
+    "read_matches",
+    "run",
+    "thresholds",
+    "train",
+]
+
+#: task -> ((test set name, data3d overlap preset), ...)
+TASKS: Dict[str, Tuple[Tuple[str, str], ...]] = {
+    "rigid3d": (("3DMatch-like", "3dmatch"), ("3DLoMatch-like", "3dlomatch")),
+    "nonrigid3d": (("4DMatch-like", "4dmatch"), ("4DLoMatch-like", "4dlomatch")),
+}
+
+#: Row keys in table order (labels depend on the config, see :func:`row_labels`).
+ROWS = ("host", "backbone", "steps1", "stepsk", "warm", "baseline")
+
+# 4DMatch's thresholds are in metres at a 0.024 m coarse ground-truth radius; ours is 0.06.
+_NONRIGID_SCALE = 2.5
+
+
+@dataclasses.dataclass(frozen=True)
+class Registration3DConfig(Config):
+    """Sizes, budget and read-out of the benchmark (lengths in object diameters).
+
+    points: points per view. superpoints: coarse superpoints per view (farthest point sampling).
+    train_pairs: training pairs (shared by every learned row). test_pairs: pairs per test set.
+    train_overlap: overlap range of the training pairs (covers both test presets).
+    iterations, batch_size, lr, warmup: Adam with linear warm-up and cosine decay, gradient
+    clipping at 1; the same for host alone and joint training.
+    d_model, n_heads, host_layers, knn, voxel_size: the host (and the head's width).
+    head_layers: attention layers of the head. match_radius: coarse ground-truth radius.
+    steps: k of the Diff-Reg(steps=k) row. warm_start_t, warm_steps: the warm-start row.
+    threshold: read-out threshold of every learned row (mutual maxima strictly above it).
+    ransac_iterations, ransac_tau: the rigid pose solver (3-point hypotheses, inlier distance).
+    icp: refine the learned rows' RANSAC poses with point-to-point ICP on the full views
+    (:func:`icp_refine`, as ``diffreg register`` does; the classical baseline always has ICP).
+    fpfh_voxel: the FPFH baseline's voxel size. cpd_max_points, cpd_iterations: CPD's caps.
+    data_seed: seed of the mesh split and of the training and test pairs.
+    """
+
+    points: int = 1024
+    superpoints: int = 128
+    train_pairs: int = 1024
+    test_pairs: int = 40
+    train_overlap: Tuple[float, float] = (0.1, 1.0)
+    iterations: int = 600
+    batch_size: int = 8
+    lr: float = 2e-3
+    warmup: int = 20
+    d_model: int = 72
+    n_heads: int = 4
+    host_layers: int = 4
+    head_layers: int = 4
+    knn: int = 16
+    voxel_size: float = 0.08
+    match_radius: float = 0.06
+    steps: int = 10
+    warm_start_t: int = 300
+    warm_steps: int = 3
+    threshold: float = 0.1
+    ransac_iterations: int = 1000
+    ransac_tau: float = 0.08
+    icp: bool = False
+    fpfh_voxel: float = 0.03
+    cpd_max_points: int = 256
+    cpd_iterations: int = 50
+    data_seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("points", "superpoints", "train_pairs", "test_pairs", "iterations",
+                     "batch_size", "steps", "warm_steps", "ransac_iterations", "knn",
+                     "cpd_max_points", "cpd_iterations"):  # fmt: skip
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}: expected an int >= 1, got {value!r}")
+        if self.superpoints < 4 or self.points < self.superpoints:
+            raise ValueError(
+                f"superpoints: expected 4 <= superpoints <= points, got {self.superpoints} "
+                f"superpoints for {self.points} points"
+            )
+        if self.batch_size > self.train_pairs:
+            raise ValueError(
+                f"batch_size: {self.batch_size} exceeds train_pairs={self.train_pairs}"
+            )
+        if not 0 <= self.warm_start_t < 1000 or self.warm_steps > self.warm_start_t + 1:
+            raise ValueError(
+                f"warm_start_t: expected 0 <= warm_start_t < 1000 with warm_steps <= "
+                f"warm_start_t + 1, got {self.warm_start_t} and {self.warm_steps}"
+            )
+        for name in ("lr", "voxel_size", "match_radius", "ransac_tau", "fpfh_voxel"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: expected a number > 0, got {getattr(self, name)!r}")
+        if not 0.0 <= self.threshold < 1.0:
+            raise ValueError(f"threshold: expected a number in [0, 1), got {self.threshold!r}")
+
+
+#: Quick mode (CI): tiny sizes; runs in seconds per task.
+QUICK = dict(
+    points=384, superpoints=48, train_pairs=24, test_pairs=6, iterations=40, batch_size=4,
+    warmup=5, d_model=48, host_layers=2, head_layers=2, knn=12, steps=3, warm_steps=2,
+    ransac_iterations=300, cpd_max_points=128, cpd_iterations=20,
+)  # fmt: skip
+
+
+def thresholds(task: str) -> Dict[str, Any]:
+    """The metric thresholds of ``task`` (object diameter = 1), as stated in the results."""
+    if task == "rigid3d":
+        return {
+            "unit": "object diameter = 1",
+            "IR": "match distance under the GT transform < 0.1",
+            "FMR": "IR > 0.05",
+            "RR": "RMSE of the pose over the clean source points < 0.1",
+            "RRE_RTE": "median over all pairs (degrees, diameters)",
+            "ir": 0.1,
+            "fmr": 0.05,
+            "rr": 0.1,
+        }
+    s = _NONRIGID_SCALE
+    return {
+        "unit": "object diameter = 1; 4DMatch's metre thresholds x 2.5 (coarse GT radius 0.06 "
+        "here, 0.024 m in 4DMatch)",
+        "IR": "distance of the matched target to the true target < 0.1",
+        "NFMR": "3 nearest anchors within 0.25, recovered within 0.1, at the GT correspondences",
+        "EPE_AccS_AccR_Outlier": "flow at the GT correspondences; AccS < 0.0625 or 2.5 %, "
+        "AccR < 0.125 or 5 %, Outlier > 0.75 or 30 %",
+        "ir": 0.04 * s,
+        "nfmr_radius": 0.1 * s,
+        "nfmr_threshold": 0.04 * s,
+        "deformation_scale": s,
+    }
+
+
+def row_labels(task: str, cfg: Registration3DConfig) -> Dict[str, str]:
+    """Printed label of each row key of :data:`ROWS`."""
+    return {
+        "host": "host alone",
+        "backbone": "Diff-Reg(backbone)",
+        "steps1": "Diff-Reg(steps=1)",
+        "stepsk": f"Diff-Reg(steps={cfg.steps})",
+        "warm": f"Diff-Reg(warm t={cfg.warm_start_t}, {cfg.warm_steps} steps)",
+        "baseline": "FPFH+RANSAC+ICP" if task == "rigid3d" else "CPD (non-rigid)",
+    }
+
+
+# ----- data -------------------------------------------------------------------------------------
+def _meshes(split_seed: int) -> Tuple[List[str], List[str]]:
+    train_ids, test_ids = data3d.mesh_split(split_seed)
+    # a near-symmetric shape has no unique pose (data3d.NEAR_SYMMETRIC)
+    keep = [m for m in test_ids if m not in data3d.NEAR_SYMMETRIC]
+    return [m for m in train_ids if m not in data3d.NEAR_SYMMETRIC], keep
+
+
+def lepard_batch(pair: Any, cfg: Registration3DConfig) -> dict:
+    """A one-pair Lepard batch (superpoints, masks, ground truth) of a data3d pair."""
+    src, tgt = torch.from_numpy(pair.src), torch.from_numpy(pair.tgt)
+    if isinstance(pair, data3d.RigidPair):
+        T = torch.from_numpy(pair.transform)[None]
+        return make_lepard_batch(
+            [src], [tgt], T, num_superpoints=cfg.superpoints, match_radius=cfg.match_radius
+        )
+    return make_lepard_batch(
+        [src], [tgt], None, [torch.from_numpy(pair.flow)],
+        num_superpoints=cfg.superpoints, match_radius=cfg.match_radius,
+    )  # fmt: skip
+
+
+def make_train_pairs(task: str, cfg: Registration3DConfig) -> List[Any]:
+    """The training pairs (train meshes only), the same for every row and seed."""
+    train_ids, _ = _meshes(cfg.data_seed)
+    maker = data3d.make_rigid_pairs if task == "rigid3d" else data3d.make_nonrigid_pairs
+    return maker(
+        train_ids, cfg.train_pairs, tuple(cfg.train_overlap), cfg.points, seed=cfg.data_seed
+    )
+
+
+def make_test_sets(task: str, cfg: Registration3DConfig) -> Dict[str, List[Any]]:
+    """Test set name -> pairs of the held-out meshes (seeds distinct from the training pairs)."""
+    _, test_ids = _meshes(cfg.data_seed)
+    maker = data3d.make_rigid_pairs if task == "rigid3d" else data3d.make_nonrigid_pairs
+    return {
+        name: maker(test_ids, cfg.test_pairs, preset, cfg.points, seed=cfg.data_seed + 1000 + k)
+        for k, (name, preset) in enumerate(TASKS[task])
+    }
+
+
+def collate(items: Sequence[dict]) -> dict:
+    """Stack one-pair Lepard batches into one batch, padding the superpoint dimension.
+
+    Equivalent to calling :func:`make_lepard_batch` on all pairs at once (farthest point
+    sampling is per cloud), without running the sampling again.
+    """
+    out: dict = {}
+    for key in items[0]:
+        values = [item[key] for item in items]
+        if isinstance(values[0], list):
+            out[key] = [v for value in values for v in value]
+        elif values[0].dim() >= 2:
+            length = max(v.shape[1] for v in values)
+            padded = []
+            for v in values:
+                pad = [0, 0] * (v.dim() - 2) + [0, length - v.shape[1]]
+                padded.append(torch.nn.functional.pad(v, pad) if length > v.shape[1] else v)
+            out[key] = torch.cat(padded)
+        else:
+            out[key] = torch.cat(values)
+    return out
+
+
+# ----- models -----------------------------------------------------------------------------------
+def build_host(cfg: Registration3DConfig, seed: int) -> LepardHost:
+    """The reference host with initial weights drawn from ``seed`` (global RNG left as it was)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return LepardHost(
+            d_model=cfg.d_model, n_heads=cfg.n_heads, n_layers=cfg.host_layers, knn=cfg.knn,
+            voxel_size=cfg.voxel_size,
+        )  # fmt: skip
+
+
+def build_head(task: str, cfg: Registration3DConfig, seed: int) -> MatchingMatrixDenoiser:
+    """The diffusion head (``rigid3d`` or ``deformable3d``), initial weights from ``seed``."""
+    name = "rigid3d" if task == "rigid3d" else "deformable3d"
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed + 7919)  # not the host's stream
+        return create_denoiser(
+            name, feat_dim=cfg.d_model, d_model=cfg.d_model, n_heads=cfg.n_heads,
+            n_layers=cfg.head_layers, voxel_size=cfg.voxel_size,
+        )  # fmt: skip
+
+
+def train(
+    host: torch.nn.Module,
+    loss_fn: LepardHostLoss,
+    batches: Sequence[dict],
+    cfg: Registration3DConfig,
+    seed: int = 0,
+    *,
+    progress: Optional[Callable[[int, float], None]] = None,
+) -> Dict[str, Any]:
+    """Train ``host`` (wrapped or not) on ``batches`` for ``cfg.iterations`` steps.
+
+    The batch order comes from ``(cfg.data_seed, seed)``, so host alone and joint training of
+    one seed see the same batches in the same order. Adam, linear warm-up then cosine decay,
+    gradient clipping at 1.
+
+    Args:
+        host: the host (wrap it first to train jointly with a head).
+        loss_fn: the host's loss module (hooked by wrap when wrapped).
+        batches: one-pair batches from :func:`lepard_batch`.
+        cfg: the config.
+        seed: the training seed (batch order).
+        progress: called as ``progress(iteration, loss)`` after every step.
+
+    Returns:
+        ``{"seconds", "losses", "diffusion_losses"}``: the wall time of the optimisation loop
+        and the per-step total and diffusion losses (the latter empty without a head).
+    """
+    params = [p for p in host.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=cfg.lr)
+    total, warm = cfg.iterations, max(1, min(cfg.warmup, cfg.iterations))
+
+    def factor(step: int) -> float:
+        if step < warm:
+            return (step + 1) / warm
+        return 0.5 * (1.0 + math.cos(math.pi * (step - warm) / max(1, total - warm)))
+
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+    order = np.random.default_rng([cfg.data_seed, seed, 17])
+    host.train()
+    losses: List[float] = []
+    diffusion: List[float] = []
+    start = time.perf_counter()
+    for step in range(total):
+        idx = order.choice(len(batches), cfg.batch_size, replace=False)
+        data = collate([batches[i] for i in idx])
+        info = loss_fn(host(data))
+        optimizer.zero_grad(set_to_none=True)
+        info["loss"].backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        optimizer.step()
+        schedule.step()
+        losses.append(float(info["loss"].detach()))
+        if "loss_diffreg" in info:
+            diffusion.append(float(info["loss_diffreg"]))
+        if progress is not None:
+            progress(step, losses[-1])
+    seconds = time.perf_counter() - start
+    host.eval()
+    return {"seconds": seconds, "losses": losses, "diffusion_losses": diffusion}
+
+
+# ----- read-out and solvers ---------------------------------------------------------------------
+def read_matches(conf: Tensor, data: dict, threshold: float) -> Tuple[Tensor, Tensor, Tensor]:
+    """Mutual maxima above ``threshold`` of a one-pair matrix (1, M, N).
+
+    Returns:
+        (src (K, 3), tgt (K, 3), index (K, 2)): the matched superpoints and their indices.
+    """
+    m = extract_matches(
+        conf.detach().float(), data["src_mask"], data["tgt_mask"], threshold=threshold,
+        mutual=True,
+    )  # fmt: skip
+    src = data["s_pcd"][0, m.i].float()
+    tgt = data["t_pcd"][0, m.j].float()
+    return src, tgt, torch.stack([m.i, m.j], 1)
+
+
+def ransac_procrustes(
+    src: Tensor,
+    tgt: Tensor,
+    *,
+    iterations: int = 1000,
+    tau: float = 0.08,
+    refine: int = 3,
+    generator: Optional[torch.Generator] = None,
+) -> Tuple[Tensor, Tensor, Tensor]:
+    """A rigid pose from putative correspondences: RANSAC over 3-point Procrustes hypotheses.
+
+    ``iterations`` triplets are drawn at once and solved in one batched
+    :func:`~diffreg_plugin.geometry.weighted_procrustes` call; the hypothesis with the most
+    correspondences within ``tau`` wins (degenerate triplets count none), then its inliers are
+    refitted ``refine`` times (inliers recomputed after each fit).
+
+    Args:
+        src: (K, 3) source points of the correspondences.
+        tgt: (K, 3) target points.
+        iterations: number of hypotheses (>= 1).
+        tau: inlier distance, unit of the points.
+        refine: refits on the inliers.
+        generator: random generator of the triplets (CPU).
+
+    Returns:
+        (R (3, 3), t (3,), inliers (K,) bool) with ``tgt ~= src @ R.T + t``. With fewer than 3
+        correspondences (or only degenerate triplets) R is the identity and t the centroid
+        difference (0 for none), and ``inliers`` is all False: no pose was determined.
+    """
+    src, tgt = src.detach().double(), tgt.detach().double()
+    K = src.shape[0]
+    eye = torch.eye(3, dtype=torch.float64)
+    none = torch.zeros(K, dtype=torch.bool)
+    if K < 3:
+        t = tgt.mean(0) - src.mean(0) if K else torch.zeros(3, dtype=torch.float64)
+        return eye, t, none
+    idx = torch.randint(0, K, (iterations, 3), generator=generator)
+    fit = weighted_procrustes(src[idx], tgt[idx])
+    pred = src[None] @ fit.R.transpose(1, 2) + fit.t[:, None, :]  # (H, K, 3)
+    close = (pred - tgt[None]).norm(dim=-1) < tau
+    repeated = (idx[:, 0] == idx[:, 1]) | (idx[:, 0] == idx[:, 2]) | (idx[:, 1] == idx[:, 2])
+    count = close.sum(1).masked_fill(fit.degenerate | repeated, -1)
+    best = int(count.argmax())
+    if int(count[best]) < 3:
+        return eye, tgt.mean(0) - src.mean(0), none
+    R, t, inliers = fit.R[best], fit.t[best], close[best]
+    for _ in range(refine):
+        again = weighted_procrustes(src[None], tgt[None], mask=inliers[None])
+        if bool(again.degenerate[0]):
+            break
+        R, t = again.R[0], again.t[0]
+        new = (src @ R.T + t - tgt).norm(dim=-1) < tau
+        if int(new.sum()) < 3 or torch.equal(new, inliers):
+            break
+        inliers = new
+    return R, t, inliers
+
+
+def icp_refine(
+    src: Tensor,
+    tgt: Tensor,
+    R: Tensor,
+    t: Tensor,
+    *,
+    iterations: int = 30,
+    max_distance: float = 0.05,
+) -> Tuple[Tensor, Tensor, float]:
+    """Point-to-point ICP from an initial pose (nearest neighbours within ``max_distance``).
+
+    Used by ``diffreg register`` after RANSAC (the benchmark's learned rows report the RANSAC
+    pose itself).
+
+    Args:
+        src: (P, 3) source cloud. tgt: (Q, 3) target cloud.
+        R: (3, 3), t: (3,): the initial pose, ``tgt ~= src @ R.T + t``.
+        iterations: most ICP iterations.
+        max_distance: correspondence distance, unit of the points.
+
+    Returns:
+        (R, t, overlap): the refined pose (the initial one when fewer than 3 points are ever
+        within ``max_distance``) and the fraction of source points within it at the end.
+    """
+    src, tgt = src.detach().double(), tgt.detach().double()
+    R, t = R.detach().double(), t.detach().double()
+    fraction = 0.0
+    for _ in range(iterations):
+        d, j = torch.cdist(src @ R.T + t, tgt).min(1)
+        keep = d < max_distance
+        fraction = float(keep.double().mean())
+        if int(keep.sum()) < 3:
+            break
+        fit = weighted_procrustes(src[keep][None], tgt[j[keep]][None])
+        if bool(fit.degenerate[0]):
+            break
+        step = (fit.R[0] - R).abs().max() + (fit.t[0] - t).abs().max()
+        R, t = fit.R[0], fit.t[0]
+        if float(step) < 1e-7:
+            break
+    return R, t, fraction
+
+
+def interpolate_flow(anchor_src: Tensor, anchor_tgt: Tensor, query: Tensor, k: int = 3) -> Tensor:
+    """Flow at ``query`` points blended from matched anchors (inverse distance, k nearest).
+
+    Args:
+        anchor_src: (A, 3) matched source points. anchor_tgt: (A, 3) their matched targets.
+        query: (Q, 3) source points to move.
+        k: anchors blended per query point.
+
+    Returns:
+        (Q, 3) float64 flow; zeros when there is no anchor (nothing is known: no motion).
+    """
+    query = query.detach().double()
+    if anchor_src.shape[0] == 0:
+        return torch.zeros_like(query)
+    a = anchor_src.detach().double()
+    flow = anchor_tgt.detach().double() - a
+    d = torch.cdist(query, a, compute_mode="donot_use_mm_for_euclid_dist")
+    d_k, idx = d.topk(min(k, a.shape[0]), dim=1, largest=False)
+    w = 1.0 / d_k.clamp_min(1e-10)
+    return (w[..., None] * flow[idx]).sum(1) / w.sum(1, keepdim=True)
+
+
+# ----- per-pair evaluation ----------------------------------------------------------------------
+def _rigid_pair_metrics(
+    pair: Any, src_c: Tensor, tgt_c: Tensor, R: Tensor, t: Tensor, has_matches: bool
+) -> Dict[str, Any]:
+    thr = thresholds("rigid3d")
+    R_gt = torch.from_numpy(pair.R).double()
+    t_gt = torch.from_numpy(pair.t).double()
+    clean = torch.from_numpy(pair.src[pair.src_inlier]).double()
+    rmse = metrics.registration_rmse(clean, R.double(), t.double(), R_gt, t_gt)
+    out = {
+        "rmse": rmse,
+        "rre": float(metrics.rotation_error_deg(R.double(), R_gt)),
+        "rte": float(metrics.translation_error(t.double(), t_gt)),
+    }
+    if has_matches:
+        out["ir"] = metrics.inlier_ratio(src_c.double(), tgt_c.double(), R_gt, t_gt, thr["ir"])
+        out["matches"] = int(src_c.shape[0])
+    return out
+
+
+def _nonrigid_pair_metrics(
+    pair: Any, data: dict, index: Tensor, anchor_src: Tensor, anchor_tgt: Tensor,
+    dense_flow: Optional[Tensor] = None,
+) -> Dict[str, Any]:  # fmt: skip
+    thr = thresholds("nonrigid3d")
+    corr = pair.correspondences
+    src_gt = torch.from_numpy(pair.src[corr[:, 0]]).double()
+    gt_flow = torch.from_numpy(pair.flow[corr[:, 0]]).double()
+    tgt_gt = src_gt + gt_flow
+    if dense_flow is None:
+        pred = interpolate_flow(anchor_src, anchor_tgt, src_gt)
+    else:
+        pred = dense_flow[torch.from_numpy(corr[:, 0])].double()
+    deform = metrics.deformation_metrics(pred, gt_flow, scale=thr["deformation_scale"])
+    # the true target of each matched source superpoint: its point plus the GT flow there
+    s_idx = data["src_superpoint_index"][0, index[:, 0]]
+    true_tgt = torch.from_numpy(pair.src + pair.flow).double()[s_idx]
+    ir = metrics.inlier_ratio_flow(
+        anchor_src.double(), anchor_tgt.double(), true_tgt, thr["ir"]
+    ) if len(index) else 0.0  # fmt: skip
+    out = {
+        "ir": ir,
+        "matches": int(len(index)),
+        "nfmr": metrics.nfmr(
+            anchor_src.double(),
+            anchor_tgt.double(),
+            src_gt,
+            tgt_gt,
+            knn=3,
+            radius=thr["nfmr_radius"],
+            threshold=thr["nfmr_threshold"],
+        ),  # fmt: skip
+    }
+    out.update({k: deform[k] for k in ("EPE", "AccS", "AccR", "Outlier")})
+    return out
+
+
+def _evaluate_host(
+    task: str,
+    host: torch.nn.Module,
+    pairs: Sequence[Any],
+    batches: Sequence[dict],
+    cfg: Registration3DConfig,
+    seed: int,
+    tick: Callable[[], None],
+) -> List[Dict[str, Any]]:
+    """Per-pair metrics of one learned row: host forward (wrapped or not), read-out, solver."""
+    rows = []
+    host.eval()
+    for k, (pair, batch) in enumerate(zip(pairs, batches)):
+        generator = torch.Generator().manual_seed(seed * 100_003 + k)
+        start = time.perf_counter()
+        with torch.no_grad():
+            data = host(dict(batch))
+        src_c, tgt_c, index = read_matches(data["conf_matrix_pred"], data, cfg.threshold)
+        if task == "rigid3d":
+            R, t, inliers = ransac_procrustes(
+                src_c, tgt_c, iterations=cfg.ransac_iterations, tau=cfg.ransac_tau,
+                generator=generator,
+            )  # fmt: skip
+            if cfg.icp and bool(inliers.any()):
+                R, t, _ = icp_refine(
+                    torch.from_numpy(pair.src), torch.from_numpy(pair.tgt), R, t,
+                    max_distance=2 * cfg.voxel_size / 3,
+                )  # fmt: skip
+            seconds = time.perf_counter() - start
+            row = _rigid_pair_metrics(pair, src_c, tgt_c, R, t, True)
+        else:
+            seconds = time.perf_counter() - start  # the flow is interpolated inside the metric
+            row = _nonrigid_pair_metrics(pair, data, index, src_c, tgt_c)
+        row["seconds"] = seconds
+        rows.append(row)
+        tick()
+    return rows
+
+
+def _evaluate_baseline(
+    task: str, pairs: Sequence[Any], batches: Sequence[dict], cfg: Registration3DConfig,
+    seed: int, tick: Callable[[], None],
+) -> List[Dict[str, Any]]:  # fmt: skip
+    from . import baselines3d
+
+    rows = []
+    for pair, batch in zip(pairs, batches):
+        if task == "rigid3d":
+            R, t, seconds = baselines3d.fpfh_ransac(pair.src, pair.tgt, cfg.fpfh_voxel, seed=seed)
+            row = _rigid_pair_metrics(
+                pair, torch.zeros(0, 3), torch.zeros(0, 3), torch.from_numpy(R),
+                torch.from_numpy(t), False,
+            )  # fmt: skip
+        else:
+            flow, seconds = baselines3d.cpd_nonrigid(
+                pair.src, pair.tgt, max_points=cfg.cpd_max_points,
+                max_iterations=cfg.cpd_iterations, seed=seed,
+            )  # fmt: skip
+            flow_t = torch.from_numpy(flow)
+            # CPD's correspondences: mutual nearest target superpoints of the moved source
+            # superpoints within the coarse ground-truth radius (its matches for IR and NFMR)
+            s_idx = batch["src_superpoint_index"][0]
+            moved = (batch["s_pcd"][0].double() + flow_t[s_idx])[None]
+            d = torch.cdist(moved, batch["t_pcd"].double())
+            close = torch.exp(-d / cfg.match_radius) * (d < cfg.match_radius)
+            src_c, tgt_c, index = read_matches(close, batch, 0.0)
+            row = _nonrigid_pair_metrics(pair, batch, index, src_c, tgt_c, dense_flow=flow_t)
+        row["seconds"] = seconds
+        rows.append(row)
+        tick()
+    return rows
+
+
+def _aggregate(task: str, per_pair: Sequence[Dict[str, Any]]) -> Dict[str, Optional[float]]:
+    """Per-set metrics of one row and seed from its per-pair values."""
+    thr = thresholds(task)
+    out: Dict[str, Optional[float]] = {}
+    has = "ir" in per_pair[0] if per_pair else False
+    if task == "rigid3d":
+        ir = [p["ir"] for p in per_pair] if has else None
+        out["IR"] = float(np.mean(ir)) if has else None
+        out["FMR"] = metrics.feature_match_recall(ir, thr["fmr"]) if has else None
+        out["RR"] = metrics.registration_recall([p["rmse"] for p in per_pair], thr["rr"])
+        out["RRE"] = float(np.median([p["rre"] for p in per_pair]))
+        out["RTE"] = float(np.median([p["rte"] for p in per_pair]))
+    else:
+        out["IR"] = float(np.mean([p["ir"] for p in per_pair]))
+        out["NFMR"] = float(np.mean([p["nfmr"] for p in per_pair]))
+        for key in ("EPE", "AccS", "AccR", "Outlier"):
+            out[key] = float(np.mean([p[key] for p in per_pair]))
+    out["matches"] = float(np.mean([p["matches"] for p in per_pair])) if has else None
+    out["ms_per_pair"] = 1000.0 * float(np.median([p["seconds"] for p in per_pair]))
+    return out
+
+
+def metric_columns(task: str) -> Tuple[str, ...]:
+    """The table's metric columns of ``task`` (the first is the main metric)."""
+    if task == "rigid3d":
+        return ("RR", "IR", "FMR", "RRE", "RTE", "matches", "ms_per_pair")
+    return ("NFMR", "IR", "EPE", "AccS", "AccR", "Outlier", "matches", "ms_per_pair")
+
+
+def _summary(per_seed: Sequence[Dict[str, Optional[float]]]) -> Dict[str, Dict[str, Any]]:
+    """Mean and spread (sample standard deviation; None for one value) of each metric."""
+    mean: Dict[str, Any] = {}
+    spread: Dict[str, Any] = {}
+    for key in per_seed[0]:
+        values = [s[key] for s in per_seed]
+        if any(v is None for v in values):
+            mean[key] = spread[key] = None
+            continue
+        mean[key] = float(np.mean(values))
+        spread[key] = float(statistics.stdev(values)) if len(values) > 1 else None
+    return {"mean": mean, "spread": spread}
+
+
+def train_models(
+    task: str,
+    cfg: Registration3DConfig,
+    seed: int,
+    train_batches: Sequence[dict],
+    progress: bool = False,
+) -> Tuple[LepardHost, LepardHost, MatchingMatrixDenoiser, Dict[str, Any]]:
+    """Train (a) the host alone and (b) the same host jointly with the head, from one seed.
+
+    Both hosts start from the same initial weights and see the same batches in the same order
+    (:func:`train`); the joint host is wrapped with the ``lepard`` adapter (shadow train mode,
+    loss weight 1) for training and returned unwrapped.
+
+    Returns:
+        (host_alone, joint_host, head, record) with ``record`` holding per variant the training
+        seconds, the first/last tenth's mean loss and the per-step losses.
+    """
+    record: Dict[str, Any] = {"seed": seed}
+    trained = {}
+    for variant in ("host_alone", "joint"):
+        host, loss_fn = build_host(cfg, seed), LepardHostLoss()
+        head = None
+        if variant == "joint":
+            head = build_head(task, cfg, seed)
+            wrap(host, "lepard", head, loss_module=loss_fn, seed=seed)
+        bar = _Progress(cfg.iterations, f"{task} seed {seed}: train {variant}", progress)
+        try:
+            info = train(host, loss_fn, train_batches, cfg, seed,
+                         progress=lambda i, v, bar=bar: bar.update(f"loss {v:.3f}"))  # fmt: skip
+        finally:
+            bar.close()
+        tenth = max(1, cfg.iterations // 10)
+        record[variant] = {
+            "seconds": info["seconds"],
+            "loss_first": float(np.mean(info["losses"][:tenth])),
+            "loss_last": float(np.mean(info["losses"][-tenth:])),
+            "losses": info["losses"],
+            "diffusion_losses": info["diffusion_losses"],
+        }
+        trained[variant] = (host, loss_fn, head)
+    # the wall clocks above drift with the machine's load: time the two steps interleaved
+    record["step_seconds"] = _step_costs(
+        {v: trained[v][:2] for v in trained}, collate(list(train_batches[: cfg.batch_size]))
+    )
+    head = unwrap(trained["joint"][0]).eval()
+    return trained["host_alone"][0].eval(), trained["joint"][0].eval(), head, record
+
+
+def _step_costs(models: Dict[str, Tuple[torch.nn.Module, Any]], batch: dict, rounds: int = 5):
+    """Median seconds of one forward + backward of each model, timed in alternation.
+
+    Gradients are discarded (no optimiser step): the models are unchanged.
+    """
+    times: Dict[str, List[float]] = {name: [] for name in models}
+    for _ in range(rounds):
+        for name, (host, loss_fn) in models.items():
+            host.train()
+            start = time.perf_counter()
+            loss_fn(host(dict(batch)))["loss"].backward()
+            times[name].append(time.perf_counter() - start)
+            host.zero_grad(set_to_none=True)
+    out = {name: float(np.median(v)) for name, v in times.items()}
+    out["ratio_joint_to_host"] = out["joint"] / out["host_alone"]
+    return out
+
+
+def head_rows(cfg: Registration3DConfig) -> Dict[str, Tuple[int, Dict[str, Any]]]:
+    """Row key -> (num_steps, sample_kwargs) of the rows that sample with the head."""
+    return {
+        "steps1": (1, {}),
+        "stepsk": (cfg.steps, {}),
+        "warm": (cfg.warm_steps, {"init": "prior", "start_t": cfg.warm_start_t}),
+    }
+
+
+def evaluate_rows(
+    task: str,
+    host_alone: torch.nn.Module,
+    joint_host: torch.nn.Module,
+    head: MatchingMatrixDenoiser,
+    pairs: Sequence[Any],
+    batches: Sequence[dict],
+    cfg: Registration3DConfig,
+    seed: int,
+    tick: Callable[[], None] = lambda: None,
+    rows: Sequence[str] = ROWS,
+) -> Dict[str, List[Dict[str, Any]]]:
+    """Per-pair metrics of every row on one test set.
+
+    The head rows attach the head to the joint host with ``wrap(..., eval_mode="replace")``
+    (the plug-in path a user runs) and detach it afterwards.
+    """
+    results: Dict[str, List[Dict[str, Any]]] = {}
+    if "host" in rows:
+        results["host"] = _evaluate_host(task, host_alone, pairs, batches, cfg, seed, tick)
+    if "backbone" in rows:
+        results["backbone"] = _evaluate_host(task, joint_host, pairs, batches, cfg, seed, tick)
+    for row, (steps, sample_kwargs) in head_rows(cfg).items():
+        if row not in rows:
+            continue
+        wrap(joint_host, "lepard", head, eval_mode="replace", num_steps=steps,
+             sample_kwargs=sample_kwargs, seed=seed, threshold=cfg.threshold)  # fmt: skip
+        try:
+            results[row] = _evaluate_host(task, joint_host, pairs, batches, cfg, seed, tick)
+        finally:
+            unwrap(joint_host)
+    if "baseline" in rows:
+        results["baseline"] = _evaluate_baseline(task, pairs, batches, cfg, seed, tick)
+    return results
+
+
+# ----- progress ---------------------------------------------------------------------------------
+class _Progress:
+    """tqdm when installed, else a line every ~10 %; silent when disabled."""
+
+    def __init__(self, total: int, label: str, enabled: bool) -> None:
+        self.total, self.label, self.enabled, self.done = total, label, enabled, 0
+        self.bar = None
+        self.start = time.perf_counter()
+        if enabled:
+            try:
+                from tqdm.auto import tqdm
+            except ImportError:
+                print(f"{label}: 0/{total}", file=sys.stderr, flush=True)
+            else:
+                self.bar = tqdm(total=total, desc=label, leave=False, dynamic_ncols=True)
+
+    def update(self, postfix: Optional[str] = None) -> None:
+        self.done += 1
+        if not self.enabled:
+            return
+        if self.bar is not None:
+            if postfix:
+                self.bar.set_postfix_str(postfix, refresh=False)
+            self.bar.update(1)
+        elif self.done == self.total or self.done % max(1, self.total // 10) == 0:
+            elapsed = time.perf_counter() - self.start
+            extra = f" ({postfix})" if postfix else ""
+            print(f"{self.label}: {self.done}/{self.total}, {elapsed:.0f} s{extra}",
+                  file=sys.stderr, flush=True)  # fmt: skip
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+# ----- the runner -------------------------------------------------------------------------------
+def make_config(quick: bool = False, **overrides: Any) -> Registration3DConfig:
+    """The full-mode config, or the quick one, with ``overrides`` (strict keys)."""
+    base = Registration3DConfig()
+    if quick:
+        base = base.replace(**QUICK)
+    if "train_overlap" in overrides:
+        overrides["train_overlap"] = tuple(overrides["train_overlap"])
+    return base.replace(**overrides) if overrides else base
+
+
+def run(
+    task: str,
+    quick: bool = False,
+    seeds: Optional[Sequence[int]] = None,
+    *,
+    out: Optional[Path] = None,
+    progress: bool = True,
+    figure: bool = True,
+    verbose: bool = True,
+    threads: Optional[int] = 1,
+    save_models: Optional[Path] = None,
+    **overrides: Any,
+) -> Dict[str, Any]:
+    """Run the benchmark of ``task``: train, evaluate every row on both test sets, report.
+
+    Args:
+        task: ``"rigid3d"`` or ``"nonrigid3d"``.
+        quick: the tiny CI configuration (:data:`QUICK`).
+        seeds: training seeds (each trains host alone and host + head); None = (0,) in quick
+            mode, (0, 1) in full mode. The classical baseline, which has nothing to train,
+            runs once, with the first seed (RANSAC's seed, CPD's subsampling); its label says
+            so when there are several seeds.
+        out: folder for ``registration3d_<task>[_quick].json`` and ``.png``; None = no files.
+        progress: progress bars (tqdm if installed, else a line every 10 %) on stderr.
+        figure: write the PNG (needs matplotlib; skipped with a note when it is missing).
+        verbose: print the table to stdout.
+        threads: torch intra-op threads during the run (restored afterwards); None = leave
+            the setting alone. The tensors are small: on a shared 2-core machine a second
+            thread mostly waits (a quick run took 9 times longer with 2 threads than with 1).
+        save_models: a folder: save the first seed's models there as ``<task>.pt`` (the
+            format of :mod:`~diffreg_plugin.bench.train_demo_weights`, which writes the same
+            file for the same config and seed).
+        **overrides: fields of :class:`Registration3DConfig` (e.g. ``iterations=60``).
+
+    Returns:
+        The result dict (what the JSON holds): ``task``, ``config``, ``seeds``, ``thresholds``,
+        ``labels``, ``sets`` (per test set and row: ``per_seed`` metrics, ``mean``, ``spread``,
+        and ``per_pair`` values), ``training`` (per seed: seconds and losses of host alone
+        and joint), ``ordering`` (the paper's claimed order checked on the main metric) and
+        ``wall_clock_s``.
+    """
+    if task not in TASKS:
+        raise ValueError(f"task: expected one of {sorted(TASKS)}, got {task!r}")
+    seeds = tuple((0,) if quick else (0, 1)) if seeds is None else tuple(int(s) for s in seeds)
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ValueError(f"seeds: expected distinct ints >= 0, got {seeds!r}")
+    cfg = make_config(quick, **overrides)
+    previous = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(int(threads))
+    try:
+        result = _run(task, quick, seeds, cfg, progress, save_models)
+    finally:
+        torch.set_num_threads(previous)
+    if verbose:
+        print(format_table(result))
+    if out is not None:
+        write_outputs(result, Path(out), figure=figure, verbose=verbose)
+    return result
+
+
+def _run(
+    task: str,
+    quick: bool,
+    seeds: Tuple[int, ...],
+    cfg: Registration3DConfig,
+    progress: bool,
+    save_models: Optional[Path] = None,
+) -> Dict[str, Any]:
+    wall = time.perf_counter()
+    labels = row_labels(task, cfg)
+
+    train_pairs = make_train_pairs(task, cfg)
+    train_batches = [lepard_batch(p, cfg) for p in train_pairs]
+    test_sets = make_test_sets(task, cfg)
+    test_batches = {name: [lepard_batch(p, cfg) for p in ps] for name, ps in test_sets.items()}
+    n_test = sum(len(ps) for ps in test_sets.values())
+
+    per_seed: Dict[str, Dict[str, List[Dict[str, Any]]]] = {
+        name: {row: [] for row in ROWS} for name in test_sets
+    }
+    per_pair: Dict[str, Dict[str, List[List[Dict[str, Any]]]]] = {
+        name: {row: [] for row in ROWS} for name in test_sets
+    }
+    training: List[Dict[str, Any]] = []
+    for seed in seeds:
+        host_alone, joint_host, head, record = train_models(task, cfg, seed, train_batches,
+                                                            progress)  # fmt: skip
+        training.append(record)
+        if save_models is not None and seed == seeds[0]:
+            from .train_demo_weights import save_trained
+
+            models = (host_alone, joint_host, head)
+            save_trained(task, cfg, seed, models, record, Path(save_models),
+                         time.perf_counter() - wall)  # fmt: skip
+        n_rows = len(ROWS) - (seed != seeds[0])
+        bar = _Progress(n_test * n_rows, f"{task} seed {seed}: evaluate", progress)
+        for name, pairs in test_sets.items():
+            rows = ROWS if seed == seeds[0] else tuple(r for r in ROWS if r != "baseline")
+            results = evaluate_rows(
+                task, host_alone, joint_host, head, pairs, test_batches[name], cfg, seed,
+                bar.update, rows=rows,
+            )  # fmt: skip
+            for row in rows:
+                per_seed[name][row].append(_aggregate(task, results[row]))
+                per_pair[name][row].append(results[row])
+        bar.close()
+
+    if len(seeds) > 1:
+        labels["baseline"] += f" (1 run, seed {seeds[0]})"
+    sets: Dict[str, Any] = {}
+    for name in test_sets:
+        sets[name] = {
+            "pairs": len(test_sets[name]),
+            "overlap_mean": float(np.mean([p.overlap for p in test_sets[name]])),
+            "rows": {
+                row: {
+                    "label": labels[row],
+                    "per_seed": per_seed[name][row],
+                    **_summary(per_seed[name][row]),
+                    "per_pair": per_pair[name][row],
+                }
+                for row in ROWS
+            },
+        }
+    result: Dict[str, Any] = {
+        "task": task,
+        "quick": quick,
+        "seeds": list(seeds),
+        "config": cfg.to_dict(),
+        "thresholds": thresholds(task),
+        "labels": labels,
+        "data": {
+            "train_meshes": _meshes(cfg.data_seed)[0],
+            "test_meshes": _meshes(cfg.data_seed)[1],
+            "train_pairs": len(train_pairs),
+            "train_overlap_mean": float(np.mean([p.overlap for p in train_pairs])),
+        },
+        "sets": sets,
+        "training": training,
+    }
+    result["ordering"] = ordering(result)
+    result["wall_clock_s"] = time.perf_counter() - wall
+    return result
+
+
+def ordering(result: Dict[str, Any]) -> Dict[str, Any]:
+    """The paper's order host < backbone < steps=1 < steps=k on the main metric, per set.
+
+    A step "holds" when the mean rises, and is "resolved" when the rise exceeds the sum of the
+    two spreads (with one seed nothing is resolved).
+    """
+    main = metric_columns(result["task"])[0]
+    chain = ("host", "backbone", "steps1", "stepsk")
+    checks = {}
+    for name, block in result["sets"].items():
+        rows = block["rows"]
+        steps = []
+        for a, b in zip(chain, chain[1:]):
+            ma, mb = rows[a]["mean"][main], rows[b]["mean"][main]
+            sa, sb = rows[a]["spread"][main] or 0.0, rows[b]["spread"][main] or 0.0
+            resolved = len(result["seeds"]) > 1 and (mb - ma) > (sa + sb)
+            steps.append({"from": a, "to": b, "delta": mb - ma, "holds": mb > ma,
+                          "resolved": bool(resolved)})  # fmt: skip
+        checks[name] = {"metric": main, "steps": steps}
+    return checks
+
+
+def _fmt(value: Optional[float], spread: Optional[float], key: str, seeds: int) -> str:
+    if value is None:
+        return "n/a"
+    digits = {"ms_per_pair": 0, "matches": 1, "RRE": 1}.get(key, 3)
+    text = f"{value:.{digits}f}"
+    if seeds > 1 and spread is not None:
+        text += f"±{spread:.{digits}f}"
+    return text
+
+
+def format_table(
+    result: Dict[str, Any], rows: Sequence[str] = ROWS, title: Optional[str] = None
+) -> str:
+    """The result as plain-text tables: one per test set, rows x metrics, mean ± spread."""
+    task = result["task"]
+    cols = metric_columns(task)
+    n = len(result["seeds"])
+    lines = [
+        f"{title or task}: seeds {result['seeds']}"
+        + (" (± = standard deviation over seeds)" if n > 1 else "")
+        + f", {result['config']['iterations']} training iterations on "
+        f"{result['data']['train_pairs']} training pairs, wall clock "
+        f"{result.get('wall_clock_s', float('nan')):.0f} s",
+        "thresholds: " + "; ".join(
+            f"{k} {v}" for k, v in result["thresholds"].items() if isinstance(v, str)
+        ),
+    ]  # fmt: skip
+    for name, block in result["sets"].items():
+        table = block["rows"]
+        cells = [[table[r]["label"]] + [
+            _fmt(table[r]["mean"][c], table[r]["spread"][c], c, n) for c in cols
+        ] for r in rows]  # fmt: skip
+        head = ["row"] + [c.replace("ms_per_pair", "ms/pair") for c in cols]
+        widths = [max(len(x[k]) for x in cells + [head]) for k in range(len(head))]
+        lines.append("")
+        lines.append(
+            f"{name}: {block['pairs']} test pairs, mean overlap {block['overlap_mean']:.2f}"
+        )
+        lines.append("  ".join(h.ljust(w) if k == 0 else h.rjust(w)
+                               for k, (h, w) in enumerate(zip(head, widths))))  # fmt: skip
+        lines.append("  ".join("-" * w for w in widths))
+        for row in cells:
+            lines.append("  ".join(x.ljust(w) if k == 0 else x.rjust(w)
+                                   for k, (x, w) in enumerate(zip(row, widths))))  # fmt: skip
+        order = result.get("ordering", {}).get(name)
+        if order:
+            marks = ", ".join(
+                f"{s['from']}->{s['to']} {s['delta']:+.3f}"
+                + (" (resolved)" if s["resolved"] else "" if s["holds"] else " (falls)")
+                for s in order["steps"]
+            )
+            lines.append(f"paper's order on {order['metric']}: {marks}")
+    if result.get("training"):
+        lines.append("")
+        lines.append("training wall clock (s), host alone vs joint: " + ", ".join(
+            f"seed {t['seed']}: {t['host_alone']['seconds']:.0f} vs {t['joint']['seconds']:.0f}"
+            for t in result["training"]
+        ))  # fmt: skip
+        costs = [t["step_seconds"] for t in result["training"] if "step_seconds" in t]
+        if costs:
+            lines.append("one training step (forward + backward, interleaved median): " + ", ".join(
+                f"{c['host_alone'] * 1000:.0f} ms vs {c['joint'] * 1000:.0f} ms "
+                f"(x{c['ratio_joint_to_host']:.2f})" for c in costs
+            ))  # fmt: skip
+    return "\n".join(lines)
+
+
+def write_outputs(
+    result: Dict[str, Any], out: Path, *, figure: bool = True, verbose: bool = True
+) -> Dict[str, Path]:
+    """Write the JSON (every number) and, with matplotlib, the PNG bar chart."""
+    out.mkdir(parents=True, exist_ok=True)
+    stem = f"registration3d_{result['task']}" + ("_quick" if result["quick"] else "")
+    paths = {"json": out / f"{stem}.json"}
+    paths["json"].write_text(json.dumps(_jsonable(result), indent=1))
+    if figure:
+        try:
+            from . import figures
+
+            paths["png"] = figures.bar_chart(result, out / f"{stem}.png")
+        except ImportError as err:
+            print(f"no figure: {err}", file=sys.stderr)
+    if verbose:
+        print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return paths
+
+
+def _jsonable(value: Any) -> Any:
+    """Floats that JSON can hold (inf -> a string), tuples -> lists."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, (np.floating, np.integer)):
+        return _jsonable(value.item())
+    return value
+
+
+def main(args: Any) -> int:
+    """``diffreg bench rigid3d|nonrigid3d`` (options parsed by the CLI)."""
+    run(args.task, quick=args.quick, seeds=args.seeds, out=args.out,
+        progress=not getattr(args, "no_progress", False),
+        save_models=getattr(args, "save_models", None))  # fmt: skip
+    return 0
+
+
+# ----- registering the user's own clouds --------------------------------------------------------
+#: Fewest distinct points per cloud that ``register`` accepts (fewer give too few superpoints).
+MIN_POINTS = 16
+
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+
+
+def shipped_weights(task: str) -> Path:
+    """Path of the shipped demo weights of ``task`` (``rigid3d`` or ``nonrigid3d``)."""
+    if task not in TASKS:
+        raise ValueError(f"task: expected one of {sorted(TASKS)}, got {task!r}")
+    return WEIGHTS_DIR / f"{task}.pt"
+
+
+def load_pipeline(
+    task: str, checkpoint_path: Optional[Path] = None
+) -> Tuple[Dict[str, torch.nn.Module], Registration3DConfig, Dict[str, Any]]:
+    """The modules, benchmark config and metadata of a checkpoint (default: the shipped one).
+
+    The file must hold a ``"host"`` and a ``"head"`` (``checkpoint.save_host_and_head`` or
+    ``save_modules``); the shipped files also hold ``"host_alone"``. The config is read from
+    the metadata key ``"config"`` when present (else the full-mode defaults with the host's
+    width).
+    """
+    from ..checkpoint import load_modules
+
+    path = Path(checkpoint_path) if checkpoint_path is not None else shipped_weights(task)
+    if checkpoint_path is None and not path.is_file():
+        raise ValueError(
+            f"no shipped weights at {path}; train them with "
+            "python -m diffreg_plugin.bench.train_demo_weights, or pass --checkpoint"
+        )
+    modules, metadata = load_modules(path, map_location="cpu")
+    for key in ("host", "head"):
+        if key not in modules:
+            raise ValueError(f"{path}: needs modules 'host' and 'head', found {sorted(modules)}")
+    if "config" in metadata:
+        cfg = Registration3DConfig.from_dict(
+            {k: tuple(v) if isinstance(v, list) else v for k, v in metadata["config"].items()}
+        )
+    else:
+        cfg = make_config(d_model=int(modules["host"].config.d_model))
+    return modules, cfg, metadata
+
+
+def _prepare_cloud(name: str, points: np.ndarray) -> np.ndarray:
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"{name}: expected points of shape (P, 3), got {pts.shape}")
+    if not np.isfinite(pts).all():
+        raise ValueError(f"{name}: contains NaN or Inf coordinates")
+    distinct = len(np.unique(pts, axis=0)) if len(pts) else 0
+    if distinct <= 1 and len(pts) > 1:
+        raise ValueError(f"{name}: all {len(pts)} points are identical; nothing to register")
+    if distinct < MIN_POINTS:
+        raise ValueError(
+            f"{name}: {distinct} distinct point(s); registration needs at least {MIN_POINTS}"
+        )
+    return pts
+
+
+def register_clouds(
+    src: np.ndarray,
+    tgt: np.ndarray,
+    *,
+    nonrigid: bool = False,
+    checkpoint_path: Optional[Path] = None,
+    steps: Optional[int] = None,
+    warm: bool = False,
+    refine: bool = True,
+    seed: int = 0,
+) -> Dict[str, Any]:
+    """Register two clouds with the shipped (or a given) host + Diff-Reg head.
+
+    Both clouds are centred on their own centroid and divided by one common scale, the larger
+    of their two diameters (the shipped weights were trained on views of objects of diameter 1:
+    two partial views of one object, rotations up to 60 degrees rigid / 30 degrees non-rigid,
+    any translation). Clouds larger than the trained ``points`` are subsampled (seeded) for
+    matching; the flow is returned for every source point. The result is in the clouds' own
+    unit.
+
+    Args:
+        src: (P, 3) source points. tgt: (Q, 3) target points.
+        nonrigid: estimate a per-point flow instead of one rigid transform.
+        checkpoint_path: a checkpoint with "host" and "head"; None = the shipped weights.
+        steps: sampling steps (default: the config's ``steps``; with ``warm`` its warm steps).
+        warm: warm-start from the host's own matrix (``warm_start_t``) instead of pure noise.
+        refine: rigid: refine the RANSAC pose with point-to-point ICP (:func:`icp_refine`).
+        seed: seed of the subsampling, the sampling noise and RANSAC.
+
+    Returns:
+        dict with ``valid`` (bool: a transform / flow was determined), ``message``,
+        ``src_corr`` (K, 3), ``tgt_corr`` (K, 3), ``score`` (K,) (the matrix entries), and for
+        rigid ``transform`` (4, 4) (``tgt ~= src @ R.T + t``), ``inlier`` (K,) bool, for
+        non-rigid ``flow`` (P, 3) (``src + flow`` is each point's place in the target).
+        ``valid`` is False (transform identity, flow 0) when fewer than 3 correspondences
+        (rigid: fewer than 3 RANSAC inliers; non-rigid: none) are found, e.g. for clouds that
+        do not overlap.
+
+    Raises:
+        ValueError: naming the cloud: NaN or Inf, fewer than :data:`MIN_POINTS` distinct
+            points, all points identical; or an unusable checkpoint.
+    """
+    src = _prepare_cloud("src", src)
+    tgt = _prepare_cloud("tgt", tgt)
+    task = "nonrigid3d" if nonrigid else "rigid3d"
+    modules, cfg, _ = load_pipeline(task, checkpoint_path)
+    host, head = modules["host"], modules["head"]
+    c_src, c_tgt = src.mean(0), tgt.mean(0)
+    diam = [data3d.normalize_unit_diameter(p)[2] for p in (src, tgt)]
+    scale = max(diam)
+    note = ""
+    if min(diam) < scale / 3:
+        note = (
+            f"the clouds' sizes differ {scale / min(diam):.1f}-fold (diameters {diam[0]:.4g}, "
+            f"{diam[1]:.4g}); the weights expect two views of one object at one scale"
+        )
+    rng = np.random.default_rng(seed)
+    s_n, t_n = (src - c_src) / scale, (tgt - c_tgt) / scale
+    sub_s = s_n[rng.choice(len(s_n), cfg.points, replace=False)] if len(s_n) > cfg.points else s_n
+    sub_t = t_n[rng.choice(len(t_n), cfg.points, replace=False)] if len(t_n) > cfg.points else t_n
+    data = make_lepard_batch(
+        [torch.from_numpy(sub_s).float()], [torch.from_numpy(sub_t).float()],
+        num_superpoints=cfg.superpoints,
+    )  # fmt: skip
+    k = steps if steps is not None else (cfg.warm_steps if warm else cfg.steps)
+    kwargs = {"init": "prior", "start_t": cfg.warm_start_t} if warm else {}
+    wrap(host, "lepard", head, eval_mode="replace", num_steps=int(k), sample_kwargs=kwargs,
+         seed=seed, threshold=cfg.threshold)  # fmt: skip
+    try:
+        with torch.no_grad():
+            out = host.eval()(data)
+    finally:
+        unwrap(host)
+    conf = out["conf_matrix_pred"]
+    src_c, tgt_c, index = read_matches(conf, out, cfg.threshold)
+    score = conf[0, index[:, 0], index[:, 1]].double().numpy() if len(index) else np.zeros(0)
+    a = src_c.double().numpy() * scale + c_src
+    b = tgt_c.double().numpy() * scale + c_tgt
+    result: Dict[str, Any] = {"src_corr": a, "tgt_corr": b, "score": score, "note": note}
+    if not nonrigid:
+        R, t, inlier = ransac_procrustes(
+            src_c, tgt_c, iterations=cfg.ransac_iterations, tau=cfg.ransac_tau,
+            generator=torch.Generator().manual_seed(seed),
+        )  # fmt: skip
+        valid = int(inlier.sum()) >= 3
+        if valid and refine:
+            # ICP on the (subsampled) clouds: the matches are between coarse superpoints
+            R, t, _ = icp_refine(
+                torch.from_numpy(sub_s), torch.from_numpy(sub_t), R, t,
+                max_distance=2 * cfg.voxel_size / 3,
+            )  # fmt: skip
+        R_np = R.numpy() if valid else np.eye(3)
+        t_np = (t.numpy() * scale + c_tgt - R_np @ c_src) if valid else np.zeros(3)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R_np, t_np
+        result.update(transform=T, inlier=inlier.numpy(), valid=valid)
+        result["message"] = (
+            f"{len(index)} correspondences, {int(inlier.sum())} RANSAC inliers"
+            if valid
+            else f"no transform: {len(index)} correspondences and {int(inlier.sum())} "
+            "consistent ones (need 3); the clouds may not overlap"
+        )
+    else:
+        valid = len(index) > 0
+        flow = interpolate_flow(
+            torch.from_numpy(a), torch.from_numpy(b), torch.from_numpy(src)
+        ).numpy()
+        result.update(flow=flow, valid=valid)
+        if valid:
+            mag = np.linalg.norm(flow, axis=1)
+            result["message"] = (
+                f"{len(index)} correspondences; flow magnitude mean {mag.mean():.4g}, median "
+                f"{np.median(mag):.4g}, max {mag.max():.4g} (unit of the clouds)"
+            )
+        else:
+            result["message"] = "no correspondences: flow set to 0; the clouds may not overlap"
+    return result
+
+
+def write_registration(result: Dict[str, Any], path: Path) -> Path:
+    """Write a :func:`register_clouds` result as ``.npz`` or ``.txt``.
+
+    ``.npz``: arrays ``valid`` (bool), ``src_corr`` (K, 3), ``tgt_corr`` (K, 3), ``score``
+    (K,), and ``transform`` (4, 4) + ``inlier`` (K,) (rigid) or ``flow`` (P, 3) (non-rigid).
+
+    ``.txt``: ``#`` comment lines (the message; for rigid the 4 x 4 transform rows, prefixed
+    ``# T``), then one line per row of data: rigid ``sx sy sz tx ty tz score inlier`` per
+    correspondence; non-rigid ``fx fy fz`` per source point (in the input's order).
+    """
+    path = Path(path)
+    if path.suffix.lower() not in (".npz", ".txt"):
+        raise ValueError(f"out: expected a .npz or .txt file, got {path}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() == ".npz":
+        arrays = {k: np.asarray(v) for k, v in result.items() if k not in ("message", "note")}
+        np.savez(path, **arrays)
+        return path
+    lines = [f"# {result['message']}", f"# valid {int(result['valid'])}"]
+    if "transform" in result:
+        lines += ["# T " + " ".join(f"{v:.9g}" for v in row) for row in result["transform"]]
+        lines.append("# sx sy sz tx ty tz score inlier")
+        for a, b, s, i in zip(result["src_corr"], result["tgt_corr"], result["score"],
+                              result["inlier"]):  # fmt: skip
+            lines.append(" ".join(f"{v:.9g}" for v in (*a, *b, s)) + f" {int(i)}")
+    else:
+        lines.append("# fx fy fz (flow of each source point)")
+        lines += [" ".join(f"{v:.9g}" for v in row) for row in result["flow"]]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def main_register(args: Any) -> int:
+    """``diffreg register SRC TGT``: print the result; exit 1 when nothing was determined."""
+    try:
+        src = data3d.load_point_cloud(args.src)
+        tgt = data3d.load_point_cloud(args.tgt)
+        previous = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            result = register_clouds(
+                src, tgt, nonrigid=args.nonrigid, checkpoint_path=args.checkpoint,
+                steps=args.steps, warm=args.warm, refine=not args.no_icp, seed=args.seed,
+            )  # fmt: skip
+        finally:
+            torch.set_num_threads(previous)
+    except ValueError as err:
+        print(f"diffreg register: error: {err}", file=sys.stderr)
+        return 2
+    if result["note"]:
+        print(f"warning: {result['note']}", file=sys.stderr)
+    print(result["message"])
+    if "transform" in result and result["valid"]:
+        print("transform (tgt = R @ src + t), 4 x 4:")
+        for row in result["transform"]:
+            print("  " + " ".join(f"{v: .6f}" for v in row))
+    if args.out is not None:
+        print(f"wrote {write_registration(result, args.out)}")
+    return 0 if result["valid"] else 1

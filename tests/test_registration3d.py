@@ -1,0 +1,280 @@
+"""Tests of the 3D benchmark runner, the demo and ``diffreg register`` (bench.registration3d)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from diffreg_plugin import cli
+from diffreg_plugin.bench import data3d
+from diffreg_plugin.bench import registration3d as r3d
+from diffreg_plugin.bench.lepard_host import make_lepard_batch
+
+# The tiniest benchmark: seconds per task.
+TINY = dict(
+    points=96, superpoints=12, train_pairs=6, test_pairs=2, iterations=3, batch_size=2,
+    warmup=1, d_model=24, host_layers=2, head_layers=2, knn=6, steps=2, warm_steps=2,
+    ransac_iterations=40, cpd_max_points=24, cpd_iterations=3,
+)  # fmt: skip
+
+
+def _numbers(result):
+    """(set, row, metric) -> value of every summary number, timings left out."""
+    out = {}
+    for name, block in result["sets"].items():
+        for row, values in block["rows"].items():
+            for key, value in values["mean"].items():
+                if key != "ms_per_pair":
+                    out[(name, row, key)] = value
+    return out
+
+
+@pytest.mark.parametrize("task", ["rigid3d", "nonrigid3d"])
+def test_quick_run_has_every_row_finite_numbers_files_and_is_reproducible(task, tmp_path, capsys):
+    rng_state = torch.random.get_rng_state()
+    threads = torch.get_num_threads()
+    result = r3d.run(task, quick=True, seeds=(0,), out=tmp_path, progress=False, **TINY)
+    assert torch.equal(torch.random.get_rng_state(), rng_state)  # global RNG untouched
+    assert torch.get_num_threads() == threads  # restored
+    table = capsys.readouterr().out
+    assert set(result["sets"]) == {name for name, _ in r3d.TASKS[task]}
+    labels = r3d.row_labels(task, r3d.make_config(True, **TINY))
+    for name, block in result["sets"].items():
+        assert name in table
+        assert set(block["rows"]) == set(r3d.ROWS)
+        for row, values in block["rows"].items():
+            assert labels[row] in table
+            for key, value in values["mean"].items():
+                if row == "baseline" and task == "rigid3d" and key in ("IR", "FMR", "matches"):
+                    assert value is None  # FPFH+RANSAC returns no correspondences
+                    continue
+                assert value is not None and math.isfinite(value), (name, row, key, value)
+    assert result["thresholds"]["unit"].startswith("object diameter = 1")
+    training = result["training"][0]
+    assert training["host_alone"]["seconds"] > 0 and training["joint"]["seconds"] > 0
+    assert len(training["joint"]["diffusion_losses"]) == TINY["iterations"]
+    stem = f"registration3d_{task}_quick"
+    saved = json.loads((tmp_path / f"{stem}.json").read_text())
+    assert saved["config"]["iterations"] == TINY["iterations"] and saved["seeds"] == [0]
+    assert (tmp_path / f"{stem}.png").stat().st_size > 0
+    again = r3d.run(task, quick=True, seeds=(0,), progress=False, verbose=False, **TINY)
+    assert _numbers(again) == _numbers(result)
+
+
+def test_config_and_task_errors():
+    with pytest.raises(ValueError, match="task"):
+        r3d.run("rigid2d", progress=False)
+    with pytest.raises(ValueError, match="did you mean 'iterations'"):
+        r3d.make_config(iteration=3)
+    with pytest.raises(ValueError, match="superpoints"):
+        r3d.make_config(points=8, superpoints=16)
+    with pytest.raises(ValueError, match="seeds"):
+        r3d.run("rigid3d", seeds=(0, 0), progress=False)
+
+
+def _rotation(angle_deg: float, axis=(0.3, -0.5, 0.8)) -> torch.Tensor:
+    a = torch.tensor(axis, dtype=torch.float64)
+    a = a / a.norm()
+    K = torch.tensor([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]], dtype=torch.float64)
+    th = math.radians(angle_deg)
+    return torch.eye(3, dtype=torch.float64) + math.sin(th) * K + (1 - math.cos(th)) * K @ K
+
+
+def test_ransac_procrustes_recovers_pose_among_outliers():
+    g = torch.Generator().manual_seed(0)
+    src = torch.rand(60, 3, generator=g, dtype=torch.float64)
+    R, t = _rotation(40.0), torch.tensor([0.2, -0.1, 0.3], dtype=torch.float64)
+    tgt = src @ R.T + t
+    tgt[30:] = torch.rand(30, 3, generator=g, dtype=torch.float64)  # half outliers
+    R_est, t_est, inliers = r3d.ransac_procrustes(src, tgt, iterations=300, tau=0.02, generator=g)
+    torch.testing.assert_close(R_est, R, atol=1e-6, rtol=0)
+    torch.testing.assert_close(t_est, t, atol=1e-6, rtol=0)
+    assert bool(inliers[:30].all()) and int(inliers[30:].sum()) <= 2
+    for k in (0, 2):
+        R0, t0, none = r3d.ransac_procrustes(src[:k], tgt[:k])
+        assert torch.equal(R0, torch.eye(3, dtype=torch.float64)) and not none.any()
+        assert bool(torch.isfinite(t0).all())
+    # identical points: every triplet is degenerate, no pose
+    same = torch.zeros(5, 3, dtype=torch.float64)
+    R1, _, none = r3d.ransac_procrustes(same, same + 1)
+    assert torch.equal(R1, torch.eye(3, dtype=torch.float64)) and not none.any()
+
+
+def test_interpolate_flow():
+    g = torch.Generator().manual_seed(1)
+    anchors = torch.rand(10, 3, generator=g, dtype=torch.float64)
+    shift = torch.tensor([0.1, 0.0, -0.2], dtype=torch.float64)
+    query = torch.rand(7, 3, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(r3d.interpolate_flow(anchors, anchors + shift, query),
+                               shift.expand(7, 3))  # fmt: skip
+    # a query on an anchor takes that anchor's flow
+    moved = anchors + torch.rand(10, 3, generator=g, dtype=torch.float64)
+    flow = r3d.interpolate_flow(anchors, moved, anchors[:3])
+    torch.testing.assert_close(flow, (moved - anchors)[:3], atol=1e-8, rtol=0)
+    assert torch.equal(r3d.interpolate_flow(anchors[:0], anchors[:0], query), torch.zeros(7, 3,
+                       dtype=torch.float64))  # fmt: skip
+
+
+def test_collate_equals_one_batch_of_all_pairs():
+    cfg = r3d.make_config(True, **TINY)
+    pairs = data3d.make_rigid_pairs(["procedural/00", "procedural/01"], 3, points=64, seed=4)
+    items = [r3d.lepard_batch(p, cfg) for p in pairs]
+    items[1] = make_lepard_batch(  # a pair with fewer superpoints than the others
+        [torch.from_numpy(pairs[1].src[:9])], [torch.from_numpy(pairs[1].tgt)],
+        torch.from_numpy(pairs[1].transform)[None], num_superpoints=cfg.superpoints,
+        match_radius=cfg.match_radius,
+    )  # fmt: skip
+    joined = r3d.collate(items)
+    srcs = [torch.from_numpy(p.src) for p in pairs]
+    srcs[1] = srcs[1][:9]
+    direct = make_lepard_batch(
+        srcs, [torch.from_numpy(p.tgt) for p in pairs],
+        torch.stack([torch.from_numpy(p.transform) for p in pairs]),
+        num_superpoints=cfg.superpoints, match_radius=cfg.match_radius,
+    )  # fmt: skip
+    assert set(joined) == set(direct)
+    for key, value in direct.items():
+        if isinstance(value, list):
+            assert all(torch.equal(a, b) for a, b in zip(joined[key], value)), key
+        else:
+            assert torch.equal(joined[key], value), key
+
+
+# ----- the demo and `diffreg register` (shipped weights) ---------------------------------------
+needs_weights = pytest.mark.skipif(
+    not all(r3d.shipped_weights(t).is_file() for t in r3d.TASKS),
+    reason="shipped weights missing (python -m diffreg_plugin.bench.train_demo_weights)",
+)
+
+
+@needs_weights
+def test_demo_runs_with_shipped_weights(tmp_path, capsys):
+    assert cli.main(["demo", "--quick", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    for label in ("host alone", "Diff-Reg(backbone)", "Diff-Reg(steps=1)", "3DMatch-like",
+                  "4DLoMatch-like", "sampling trajectory"):  # fmt: skip
+        assert label in out
+    report = json.loads((tmp_path / "demo_3d.json").read_text())
+    assert set(report["tasks"]) == {"rigid3d", "nonrigid3d"}
+    for name in ("demo_correspondences.png", "demo_trajectory_rigid3d.png",
+                 "demo_trajectory_nonrigid3d.png"):  # fmt: skip
+        assert (tmp_path / name).stat().st_size > 0
+
+
+def _example_pair(kind: str = "rigid"):
+    if kind == "rigid":
+        return data3d.make_rigid_pairs(
+            ["procedural/13"], 1, "3dmatch", points=1024, seed=3, max_rotation_deg=30.0
+        )[0]
+    return data3d.make_nonrigid_pairs(["procedural/13"], 1, "4dmatch", points=1024, seed=3)[0]
+
+
+def _write(path, points):
+    if path.suffix == ".npy":
+        np.save(path, np.asarray(points))
+    else:
+        np.savetxt(path, np.asarray(points))
+    return str(path)
+
+
+@needs_weights
+def test_register_two_files_writes_npz_and_txt(tmp_path, capsys):
+    pair = _example_pair()
+    src, tgt = _write(tmp_path / "s.xyz", pair.src * 3.0), _write(tmp_path / "t.npy", pair.tgt * 3)
+    code = cli.main(["register", src, tgt, "--out", str(tmp_path / "r.npz")])
+    out = capsys.readouterr().out
+    assert code in (0, 1) and "correspondences" in out
+    saved = np.load(tmp_path / "r.npz")
+    assert saved["transform"].shape == (4, 4) and np.isfinite(saved["transform"]).all()
+    R = saved["transform"][:3, :3]
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
+    assert saved["src_corr"].shape == saved["tgt_corr"].shape and saved["src_corr"].shape[1] == 3
+    if code == 0:  # the easy pair is registered: the pose is close to the truth (unit x3)
+        err = np.linalg.norm(saved["transform"][:3, :3] - pair.R, 2)
+        assert err < 0.35, err
+    assert cli.main(["register", src, tgt, "--out", str(tmp_path / "r.txt")]) in (0, 1)
+    text = (tmp_path / "r.txt").read_text().splitlines()
+    assert sum(line.startswith("# T ") for line in text) == 4
+    rows = [line for line in text if not line.startswith("#")]
+    assert all(len(line.split()) == 8 for line in rows)
+    # non-rigid: a flow for every source point
+    nr = _example_pair("nonrigid")
+    src, tgt = _write(tmp_path / "a.xyz", nr.src), _write(tmp_path / "b.xyz", nr.tgt)
+    code = cli.main(["register", src, tgt, "--nonrigid", "--out", str(tmp_path / "f.txt")])
+    assert code in (0, 1)
+    flow = np.loadtxt(tmp_path / "f.txt")
+    assert flow.shape == (len(nr.src), 3) and np.isfinite(flow).all()
+
+
+@needs_weights
+def test_register_bad_inputs_give_clear_errors_or_documented_results(tmp_path, capsys):
+    pair = _example_pair()
+    good = _write(tmp_path / "good.xyz", pair.tgt)
+    cases = {
+        "few": (np.random.default_rng(0).random((10, 3)), "10 distinct point"),
+        "same": (np.ones((50, 3)), "all 50 points are identical"),
+    }
+    for name, (points, message) in cases.items():
+        bad = _write(tmp_path / f"{name}.xyz", points)
+        assert cli.main(["register", bad, good]) == 2, name
+        assert message in capsys.readouterr().err, name
+    nan = pair.src.copy()
+    nan[5, 1] = np.nan
+    assert cli.main(["register", _write(tmp_path / "nan.npy", nan), good]) == 2
+    assert "NaN" in capsys.readouterr().err
+    assert cli.main(["register", str(tmp_path / "missing.xyz"), good]) == 2
+    assert "no such file" in capsys.readouterr().err
+    # duplicated points: a result, finite
+    dup = _write(tmp_path / "dup.xyz", np.concatenate([pair.src, pair.src]))
+    assert cli.main(["register", dup, good, "--out", str(tmp_path / "dup.npz")]) in (0, 1)
+    assert np.isfinite(np.load(tmp_path / "dup.npz")["transform"]).all()
+    # very different sizes: a warning, a finite result
+    big = _write(tmp_path / "big.xyz", pair.src * 50.0)
+    assert cli.main(["register", big, good, "--out", str(tmp_path / "big.npz")]) in (0, 1)
+    assert "sizes differ" in capsys.readouterr().err
+    assert np.isfinite(np.load(tmp_path / "big.npz")["transform"]).all()
+    # no overlap at all: a documented result (valid flag), never NaN
+    far = data3d.make_rigid_pairs(["procedural/22"], 1, "3dmatch", points=600, seed=1)[0].src
+    lone = _write(tmp_path / "lone.xyz", far[far[:, 0] > np.median(far[:, 0])])
+    code = cli.main(["register", lone, good, "--out", str(tmp_path / "lone.npz")])
+    saved = np.load(tmp_path / "lone.npz")
+    assert code == (0 if bool(saved["valid"]) else 1)
+    assert np.isfinite(saved["transform"]).all() and np.isfinite(saved["score"]).all()
+    # the library call names the argument
+    with pytest.raises(ValueError, match="src: expected points of shape"):
+        r3d.register_clouds(np.zeros((5, 2)), pair.tgt)
+    with pytest.raises(ValueError, match="out: expected a .npz or .txt"):
+        r3d.write_registration({"message": "", "valid": False}, tmp_path / "x.csv")
+
+
+def test_cli_bench_dispatch_and_options(monkeypatch, tmp_path, capsys):
+    parser = cli.build_parser()
+    args = parser.parse_args(["bench", "rigid3d"])
+    assert (args.task, args.quick, args.seeds, args.save_models) == ("rigid3d", False, None, None)
+    args = parser.parse_args(["bench", "nonrigid3d", "--quick", "--seeds", "3", "4"])
+    assert args.seeds == [3, 4] and args.quick
+    with pytest.raises(SystemExit):
+        parser.parse_args(["bench", "rigid2d"])
+    seen = {}
+
+    def fake_run(task, **kwargs):
+        seen.update(task=task, **kwargs)
+        return {}
+
+    monkeypatch.setattr(r3d, "run", fake_run)
+    assert cli.main(["bench", "nonrigid3d", "--quick", "--out", str(tmp_path)]) == 0
+    assert seen["task"] == "nonrigid3d" and seen["quick"] and seen["seeds"] is None
+    from diffreg_plugin.bench import permutation
+
+    fake = {"losses": [1.0, 0.5], "train_seconds": 0.1, "train_steps": 2,
+            "rows": {"chance": {"accuracy": 0.1, "ms_per_item": 0.0}}}  # fmt: skip
+    monkeypatch.setattr(permutation, "run", lambda quick, seed: dict(fake, seed_seen=seed))
+    assert cli.main(["bench", "permutation", "--seeds", "5", "--out", str(tmp_path)]) == 0
+    assert "Permutation recovery" in capsys.readouterr().out
+    assert json.loads((tmp_path / "bench_permutation.json").read_text())["seed_seen"] == 5
+    args = parser.parse_args(["register", "a.xyz", "b.ply", "--nonrigid", "--steps", "3"])
+    assert args.nonrigid and args.steps == 3 and args.checkpoint is None and not args.warm
