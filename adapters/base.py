@@ -80,6 +80,7 @@ class Adapter(abc.ABC):
         taps: dotted submodule names to hook ("" = the host itself).
         expected_params: tap name -> parameter names its ``forward`` must accept, in this
             relative order; checked by :meth:`check_host` before anything is mutated.
+        loss_key: the key under which :meth:`inject_loss` reports the diffusion loss.
 
     Only :meth:`extract` is abstract. The defaults: ``write_back`` keeps the output in shadow
     mode and raises in replace mode; ``inject_loss`` handles a tensor loss and a dict with
@@ -88,6 +89,7 @@ class Adapter(abc.ABC):
 
     name: ClassVar[str] = "adapter"
     taps: tuple[str, ...] = ()
+    loss_key: str = "loss_diffreg"  # where inject_loss reports the detached diffusion loss
     expected_params: Mapping[str, tuple[str, ...]] = {}
 
     # ----- checks ------------------------------------------------------------------------------
@@ -175,6 +177,9 @@ class Adapter(abc.ABC):
 
         Raises:
             TypeError: the output is neither a tensor nor a mapping with ``'loss'``.
+
+        A mapping comes back as a copy with ``'loss'`` increased and the detached diffusion loss
+        reported under ``self.loss_key``.
         """
         if isinstance(loss_output, Tensor):
             return loss_output + weight * diffusion_loss
@@ -184,7 +189,7 @@ class Adapter(abc.ABC):
             if not isinstance(loss_output, MutableMapping):
                 new.update(loss_output)
             new["loss"] = loss_output["loss"] + weight * diffusion_loss
-            new["loss_diffreg"] = diffusion_loss.detach()
+            new[self.loss_key] = diffusion_loss.detach()
             return new
         raise TypeError(
             f"{self.name} adapter cannot add the diffusion loss to a loss output of type "

@@ -35,7 +35,6 @@ The adapter hooks ``coarse_matching`` (the name is configurable):
 
 from __future__ import annotations
 
-import copy
 import inspect
 from collections.abc import Mapping, MutableMapping, Sequence
 from typing import Any, Optional
@@ -277,30 +276,6 @@ class LepardAdapter(Adapter):
         new = (matrix, matches) + rest
         return new if isinstance(output, tuple) else type(output)(new)
 
-    def inject_loss(
-        self, loss_output: Any, diffusion_loss: Tensor, weight: float, args: tuple, kwargs: dict
-    ) -> Any:
-        """A copy of the loss dict with ``'loss' + weight * diffusion_loss`` and the report key.
-
-        Raises:
-            TypeError: the loss output is neither a mapping with ``'loss'`` nor a tensor.
-        """
-        if isinstance(loss_output, Mapping) and "loss" in loss_output:
-            # a copy: Lepard's trainer keeps only the returned dict, other callers may hold theirs
-            new = copy.copy(loss_output) if isinstance(loss_output, MutableMapping) else {}
-            if not isinstance(loss_output, MutableMapping):
-                new.update(loss_output)
-            new["loss"] = loss_output["loss"] + weight * diffusion_loss
-            new[self.loss_key] = diffusion_loss.detach()
-            return new
-        if isinstance(loss_output, Tensor):
-            return loss_output + weight * diffusion_loss
-        raise TypeError(
-            f"{self.name} adapter: the loss module returned {type(loss_output).__name__}; "
-            "expected Lepard's loss dict with a 'loss' entry (MatchMotionLoss) or a tensor"
-        )
-
-    # ----- helpers -----------------------------------------------------------------------------
     def _get_match(self, module: nn.Module, matrix: Tensor, output: Any) -> Tensor:
         """The host's own read-out: ``module.get_match(matrix, thr[, mutual=])[0]``."""
         B, M, N = matrix.shape

@@ -65,7 +65,6 @@ columns = image superpixels:
 
 from __future__ import annotations
 
-import copy
 import inspect
 import math
 import numbers
@@ -868,29 +867,6 @@ class Matr2D3DAdapter(Adapter):
             return None
         new = (img_idx, pcd_idx, scores) + tuple(output[3:])
         return new if isinstance(output, tuple) else type(output)(new)
-
-    def inject_loss(
-        self, loss_output: Any, diffusion_loss: Tensor, weight: float, args: tuple, kwargs: dict
-    ) -> Any:
-        """A copy of ``OverallLoss``'s dict: ``'loss' + weight * diffusion_loss``, the report key.
-
-        Raises:
-            TypeError: the loss output is neither a mapping with ``'loss'`` nor a tensor.
-        """
-        if isinstance(loss_output, Mapping) and "loss" in loss_output:
-            # a copy: the trainer may keep a reference to the host's own dict
-            new = copy.copy(loss_output) if isinstance(loss_output, MutableMapping) else {}
-            if not isinstance(loss_output, MutableMapping):
-                new.update(loss_output)
-            new["loss"] = loss_output["loss"] + weight * diffusion_loss
-            new[self.loss_key] = diffusion_loss.detach()
-            return new
-        if isinstance(loss_output, Tensor):
-            return loss_output + weight * diffusion_loss
-        raise TypeError(
-            f"{self.name} adapter: the loss module returned {type(loss_output).__name__}; "
-            "expected 2D3D-MATR's loss dict with a 'loss' entry (OverallLoss) or a tensor"
-        )
 
     def __getstate__(self) -> dict:
         # copies (deepcopy for an EMA model, pickling) start without one forward's leftovers
