@@ -80,6 +80,7 @@ from ..pnp import weighted_pnp
 from ..wrap import unwrap, wrap
 from . import data2d
 from .matr2d3d_host import Matr2D3DHost, Matr2D3DHostLoss, make_matr2d3d_batch
+from .training import warmup_cosine
 
 __all__ = [
     "QUICK",
@@ -470,14 +471,8 @@ def train(host: torch.nn.Module, loss_fn: Matr2D3DHostLoss, batches: Sequence[di
     """Adam, warm-up + cosine, clip 1; the batch order comes from data_seed alone."""
     params = [p for p in host.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=cfg.lr)
-    total, warm = cfg.iterations, max(1, min(cfg.warmup, cfg.iterations))
-
-    def factor(step: int) -> float:
-        if step < warm:
-            return (step + 1) / warm
-        return 0.5 * (1.0 + math.cos(math.pi * (step - warm) / max(1, total - warm)))
-
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+    total = cfg.iterations
+    sched = warmup_cosine(opt, total, cfg.warmup)
     order = np.random.default_rng([cfg.data_seed, 17])
     host.train()
     losses, diff = [], []

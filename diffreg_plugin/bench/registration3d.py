@@ -79,6 +79,7 @@ from ..geometry import extract_matches, weighted_procrustes
 from ..wrap import unwrap, wrap
 from . import data3d
 from .lepard_host import LepardHost, LepardHostLoss, make_lepard_batch
+from .training import warmup_cosine
 
 __all__ = [
     "ROWS",
@@ -352,14 +353,8 @@ def train(
     """
     params = [p for p in host.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=cfg.lr)
-    total, warm = cfg.iterations, max(1, min(cfg.warmup, cfg.iterations))
-
-    def factor(step: int) -> float:
-        if step < warm:
-            return (step + 1) / warm
-        return 0.5 * (1.0 + math.cos(math.pi * (step - warm) / max(1, total - warm)))
-
-    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+    total = cfg.iterations
+    schedule = warmup_cosine(optimizer, total, cfg.warmup)
     order = np.random.default_rng([cfg.data_seed, seed, 17])
     host.train()
     losses: List[float] = []
