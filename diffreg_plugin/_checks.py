@@ -96,3 +96,20 @@ def check_same_device(**tensors: Optional[torch.Tensor]) -> None:
     if len(set(devices.values())) > 1:
         listing = ", ".join(f"{n} on {d}" for n, d in devices.items())
         raise ValueError(f"all inputs must be on one device, got {listing}")
+
+
+def check_finite(name: str, x: torch.Tensor) -> None:
+    """Raise a ValueError naming ``name`` when ``x`` holds a NaN or an Inf.
+
+    Cheap for large tensors: the sum of ``x`` (one read) is finite only when every entry is,
+    since NaN and Inf propagate through a sum; only a non-finite sum (NaN/Inf, or an overflow
+    of huge finite values) falls back to the exact elementwise test. Skipped while tracing,
+    as ``check_tensor``'s own test.
+    """
+    if is_tracing() or x.numel() == 0:
+        return
+    acc = torch.float32 if x.dtype in (torch.float16, torch.bfloat16) else x.dtype
+    if bool(torch.isfinite(x.sum(dtype=acc))):
+        return
+    if not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name}: contains NaN or Inf values")

@@ -21,10 +21,9 @@ from typing import Any, ClassVar, Mapping, NamedTuple, Optional
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_mask, check_same_device, check_tensor, is_tracing
+from ._checks import check_finite, check_mask, check_same_device, check_tensor, is_tracing
 from .config import Config
 from .diffusion import DDIMSampler, NoiseSchedule, q_sample, sample_noise
-from .projections import check_finite
 from .registry import DENOISERS, LOSSES, PROJECTIONS
 
 
@@ -268,6 +267,17 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
                     f"{tuple(feats.shape)}"
                 )
 
+    def prepare(self, cond: MatchingCondition) -> MatchingCondition:
+        """Condition-only work shared by every step of one :meth:`sample` call.
+
+        ``sample`` calls it once and passes the returned condition to each step, so a head can
+        compute what does not change across steps (its feature encoding, ...) a single time.
+        The default returns ``cond`` unchanged. An override must return a condition that every
+        step treats exactly as ``cond`` (same results) and may cache only values computed
+        without autograd: ``sample`` runs under ``torch.no_grad``.
+        """
+        return cond
+
     # ----- one step, the loss, sampling --------------------------------------------------------
     def forward(self, x_t: Tensor, t: Tensor, cond: MatchingCondition) -> DenoiseOutput:
         """One denoise step: predict the clean matrix E0 from ``x_t`` (B, M, N) at ``t`` (B,).
@@ -388,6 +398,7 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
             empty = cond.feats0.new_zeros(B, M, N)
             return SampleOutput(empty, timesteps, [] if return_trajectory else None)
         device, dtype = cond.device, cond.dtype
+        cond = self.prepare(cond)
         if init is None:
             x = sample_noise(
                 (B, M, N), self.config.noise, generator=generator, device=device, dtype=dtype,

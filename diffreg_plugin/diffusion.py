@@ -465,12 +465,12 @@ class DDIMSampler:
         if int(self.prev_timesteps[index]) < 0:
             # At the clean end the sample is the estimate itself; no arithmetic, so bitwise.
             return StepOutput(x_t.copy_(x0) if in_place else x0.clone(), x0_pred)
+        # c_xt x_t + c_x0 x0 as one scaled add (no full-size temporary for c_x0 x0); the same
+        # operations in place and out of place, so both round alike.
         if in_place:
-            # (c_x0 x0) + (c_xt x_t), as below: products and sum commute bitwise; no fused
-            # multiply-add (add_ with alpha may fuse and round differently).
-            prev = x_t.mul_(c_xt).add_(x0 * c_x0)
+            prev = x_t.mul_(c_xt).add_(x0, alpha=c_x0)
         else:
-            prev = c_x0 * x0 + c_xt * x_t
+            prev = torch.add(x_t * c_xt, x0, alpha=c_x0)
         if sigma > 0:
             if variance_noise is None:
                 z = sample_noise(

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ._checks import check_tensor
+from ._checks import check_tensor, is_tracing
 from .aggregated_attention import AggregatedAttentionLayer
 from .api import MatchingCondition, Tokens
 from .embeddings import fourier_features
@@ -142,11 +142,13 @@ def expected_flow(p: Tensor, hw0: Sequence[int], hw1: Sequence[int], eps: float 
     B = p.shape[0]
     pos0 = grid_positions((h0, w0), p.device, p.dtype)
     pos1 = grid_positions((h1, w1), p.device, p.dtype)
-    mass = p.sum(dim=2)  # (B, M)
+    # One product reads p once for all three moments: sum p y, sum p |y|^2 and sum p.
+    basis = torch.cat([pos1, (pos1 * pos1).sum(-1, keepdim=True), torch.ones_like(pos1[:, :1])], 1)
+    moments = p @ basis  # (B, M, 4)
+    mass = moments[..., 3]
     # The eps prior on the own position keeps empty rows finite and barely moves real ones.
-    position = (p @ pos1 + eps * pos0) / (mass + eps)[..., None]
-    second = p @ (pos1 * pos1).sum(-1, keepdim=True)  # E|y|^2 under the row, unnormalised
-    var = (second[..., 0] + eps * (pos0 * pos0).sum(-1)) / (mass + eps) - (position**2).sum(-1)
+    position = (moments[..., :2] + eps * pos0) / (mass + eps)[..., None]
+    var = (moments[..., 2] + eps * (pos0 * pos0).sum(-1)) / (mass + eps) - (position**2).sum(-1)
     spread = var.clamp_min(0.0).sqrt()
     return GridFlow(
         position.reshape(B, h0, w0, 2),
@@ -190,8 +192,10 @@ def backward_warp(
         raise ValueError(f"feats0: expected shape ({p.shape[0]}, {p.shape[1]}, C), got {(B, M, C)}")
     pos0 = grid_positions((h0, w0), p.device, p.dtype)
     pos1 = grid_positions((h1, w1), p.device, p.dtype)
-    mass = p.sum(dim=1)  # (B, N)
-    position = (p.transpose(1, 2) @ pos0 + eps * pos1) / (mass + eps)[..., None]  # (B, N, 2)
+    # [x, 1]^T p reads p once in its memory order (p^T @ [x, 1] is about 2x slower on the CPU).
+    moments = (torch.cat([pos0, torch.ones_like(pos0[:, :1])], 1).t() @ p).transpose(1, 2)
+    mass = moments[..., 2]  # (B, N)
+    position = (moments[..., :2] + eps * pos1) / (mass + eps)[..., None]  # (B, N, 2)
     # align_corners=True: cell k of n sits at 2 k / (n - 1) - 1 (n = 1: the only cell).
     scale = position.new_tensor([2.0 / max(w0 - 1, 1), 2.0 / max(h0 - 1, 1)])
     grid = (position * scale - 1.0).reshape(B, h1, w1, 2).to(feats0.dtype)
@@ -240,16 +244,25 @@ def noise_aware_read(
     var = (1.0 - ab).clamp_min(1e-12)
     slope = (ab.sqrt() / var).to(cdtype)[:, None, None]
     offset = (ab / (2.0 * var)).to(cdtype)[:, None, None]
-    logits = slope * x_t.to(cdtype) - offset
+    # One working matrix, built in place: p = exp(l - peak) / (sum exp(l - peak) + exp(slot -
+    # peak)), the same posterior as exp(l - logsumexp) with one exp and about half the passes.
+    p = torch.mul(x_t.to(cdtype), slope)  # l + offset, a new matrix: x_t is not touched
     valid1 = torch.ones(B, N, dtype=torch.bool, device=x_t.device) if mask1 is None else mask1
-    logits = logits.masked_fill(~valid1[:, None, :], float("-inf"))
-    n = valid1.sum(1).clamp_min(1).to(cdtype)
-    slot = torch.log(n)[:, None, None].expand(B, M, 1)
-    peak = torch.maximum(logits.amax(2, keepdim=True), slot)  # finite: the slot is
-    lse = peak + torch.log(torch.exp(logits - peak).sum(2, keepdim=True) + torch.exp(slot - peak))
-    p = torch.exp(logits - lse)
-    if mask0 is not None:
-        p = p.masked_fill(~mask0[:, :, None], 0.0)
+    if is_tracing() or not bool(valid1.all()):  # no data-dependent branch while tracing
+        p.masked_fill_(~valid1[:, None, :], float("-inf"))
+    slot = torch.log(valid1.sum(1).clamp_min(1).to(cdtype))[:, None, None]
+    # finite (the slot is); detached: p does not depend on it, and amax must not save p
+    peak = torch.maximum(p.detach().amax(2, keepdim=True) - offset, slot)
+    p = p.sub_(offset + peak).exp_()
+    denom = p.sum(2, keepdim=True) + torch.exp(slot - peak)
+    grad = p.requires_grad  # in-place ops on a tensor autograd saved would break backward
+    p = p / denom if grad else p.div_(denom)
+    if mask0 is not None and (is_tracing() or not bool(mask0.all())):
+        p = (
+            p.masked_fill(~mask0[:, :, None], 0.0)
+            if grad
+            else p.masked_fill_(~mask0[:, :, None], 0.0)
+        )
     return p
 
 

@@ -224,7 +224,7 @@ class UnrolledSampler(nn.Module):
             coefficients = self._coefficients[index]
             if coefficients is not None:  # else the clean end: the sample is the estimate
                 c_x0, c_xt = coefficients
-                x = c_x0 * estimate.to(x.dtype) + c_xt * x
+                x = torch.add(x * c_xt, estimate.to(x.dtype), alpha=c_x0)  # as DDIMSampler
         return estimate
 
 

@@ -26,7 +26,7 @@ from typing import ContextManager, NamedTuple, Optional, Union
 import torch
 from torch import Tensor
 
-from ._checks import check_mask, check_tensor, is_tracing
+from ._checks import check_finite, check_mask, check_tensor, is_tracing
 from .registry import PROJECTIONS
 
 __all__ = ["sinkhorn", "softmax", "dual_softmax"]
@@ -43,23 +43,6 @@ def _autocast_off(device: torch.device) -> ContextManager:
 def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
     """At least float32: half precision is too coarse for exp/log normalisations."""
     return torch.promote_types(dtype, torch.float32)
-
-
-def check_finite(name: str, x: Tensor) -> None:
-    """Raise a ValueError naming ``name`` when ``x`` holds a NaN or an Inf.
-
-    Cheap for large tensors: the sum of ``x`` (one read) is finite only when every entry is,
-    since NaN and Inf propagate through a sum; only a non-finite sum (NaN/Inf, or an overflow
-    of huge finite values) falls back to the exact elementwise test. Skipped while tracing,
-    as ``check_tensor``'s own test.
-    """
-    if is_tracing() or x.numel() == 0:
-        return
-    acc = torch.float32 if x.dtype in (torch.float16, torch.bfloat16) else x.dtype
-    if bool(torch.isfinite(x.sum(dtype=acc))):
-        return
-    if not bool(torch.isfinite(x).all()):
-        raise ValueError(f"{name}: contains NaN or Inf values")
 
 
 def _check_inputs(

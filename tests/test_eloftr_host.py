@@ -360,11 +360,8 @@ def test_local_weights_load_strictly_and_freeze(tmp_path):
 
 # ----- the eloftr adapter attaches to this host ---------------------------------------------------
 def test_eloftr_adapter_attaches():
-    drp = pytest.importorskip("diffreg_plugin")
-    try:
-        from diffreg_plugin.adapters.eloftr import ELoFTRAdapter  # noqa: F401
-    except Exception as exc:  # the adapter is developed alongside
-        pytest.skip(f"eloftr adapter not importable: {exc}")
+    import diffreg_plugin as drp
+
     torch.manual_seed(0)
     host = ELoFTRHost(**TINY)
     loss_fn = ELoFTRHostLoss(host.config)

@@ -355,6 +355,19 @@ def test_sample_from_noise_and_warm_start():
     assert bool(torch.isfinite(warm.matrix).all())
 
 
+def test_sampling_with_cached_feature_tokens_equals_without(monkeypatch):
+    head = create_denoiser("image2d", **SMALL).eval()
+    cond = grid_cond(2, (5, 6), (6, 4))
+    cached = head.sample(cond, num_steps=3, generator=torch.Generator().manual_seed(1)).matrix
+    prepared = head.prepare(cond)  # outside no_grad: nothing is cached (no gradient to carry)
+    assert prepared is cond
+    with torch.no_grad():
+        assert len(head.prepare(cond).extras) == len(cond.extras) + 1
+    monkeypatch.setattr(head, "prepare", lambda c: c)
+    plain = head.sample(cond, num_steps=3, generator=torch.Generator().manual_seed(1)).matrix
+    assert torch.equal(cached, plain)
+
+
 def test_missing_or_wrong_grid_extras_raise():
     head = create_denoiser("image2d", **SMALL)
     cond = MatchingCondition(torch.randn(1, 12, 16), torch.randn(1, 12, 16))

@@ -8,8 +8,6 @@ installs the fixture with pip (``pytest -m slow``).
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
 import shutil
 import subprocess
 import sys
@@ -29,13 +27,6 @@ NAME = "example_sharpen"
 VALUE = "diffreg_example_plugin:sharpened_softmax"
 
 
-def _needs_builtins(module: str) -> None:
-    # The global registry imports its built-in module first; skip (not fail) while a module of
-    # the library is still being written.
-    if importlib.util.find_spec(module) is None:
-        pytest.skip(f"{module} does not exist yet")
-
-
 def _forget_plugin() -> None:
     for name in [m for m in sys.modules if m == PACKAGE or m.startswith(PACKAGE + ".")]:
         del sys.modules[name]
@@ -45,7 +36,6 @@ def _forget_plugin() -> None:
 @pytest.fixture
 def plugin_on_path(tmp_path, monkeypatch):
     """The fixture distribution, "installed" into tmp_path, visible to the global registries."""
-    _needs_builtins("diffreg_plugin.projections")
     site = tmp_path / "site"
     shutil.copytree(FIXTURE / PACKAGE, site / PACKAGE, ignore=shutil.ignore_patterns("__pycache__"))
     info = site / f"{PACKAGE}-{VERSION}.dist-info"
@@ -99,8 +89,6 @@ def test_plugin_listed_by_list_plugins_and_cli(plugin_on_path, capsys):
     from diffreg_plugin import cli
     from diffreg_plugin.registry import list_plugins
 
-    for module in ("embeddings", "denoisers", "adapters", "losses"):
-        _needs_builtins(f"diffreg_plugin.{module}")
     assert list_plugins()["projections"][NAME] == DIST
     assert cli.main(["plugins", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["projections"][NAME] == DIST
@@ -110,7 +98,6 @@ def test_plugin_listed_by_list_plugins_and_cli(plugin_on_path, capsys):
 
 
 def test_denoiser_with_plugin_projection(plugin_on_path):
-    _needs_builtins("diffreg_plugin.denoisers")
     import torch
 
     from diffreg_plugin.api import MatchingCondition, create_denoiser
@@ -143,7 +130,6 @@ def test_denoiser_with_plugin_projection(plugin_on_path):
 
 def test_registry_forgets_plugin_after_teardown():
     # Runs after the tests above (file order): the fixture's teardown refreshed the registry.
-    _needs_builtins("diffreg_plugin.projections")
     assert NAME not in PROJECTIONS.names()
     assert PACKAGE not in sys.modules
 
@@ -151,7 +137,6 @@ def test_registry_forgets_plugin_after_teardown():
 @pytest.mark.slow
 def test_pip_installed_fixture(tmp_path, monkeypatch):
     """``pip install`` the fixture for real (offline, no deps) and find its entry point."""
-    _needs_builtins("diffreg_plugin.projections")
     source = tmp_path / "src"
     shutil.copytree(  # build a copy: the build leaves build/ and egg-info behind
         FIXTURE, source, ignore=shutil.ignore_patterns("__pycache__", "build", "*.egg-info")

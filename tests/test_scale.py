@@ -403,13 +403,20 @@ def test_bench_scale_quick_smoke(tmp_path, capsys):
     rows = result["overhead"]["rows"]
     assert {(r["head"], r["start"], r["steps"]) for r in rows} == {
         (h, s, k) for h in ("image2d", "generic") for s in ("noise", "warm") for k in scale.STEPS
-    } | {("image2d (proposed)", "noise", k) for k in scale.STEPS}
+    }
     assert all(r["ratio"] > 0 for r in rows)
-    assert set(result["stages"]) == {"image2d", "generic", "image2d (proposed)"}
+    assert set(result["stages"]) == {"image2d", "generic"}
+    assert all(scale.floor_ms(stages, 4) > 0 for stages in result["stages"].values())
     assert [r["size"] for r in result["sinkhorn"]] == [64, 128]
     assert all(v < 1e-5 for v in result["accuracy"].values())
     printed = capsys.readouterr().out
     assert "| image2d | noise | 4 |" in printed and "sinkhorn, 20 iterations" in printed
+    assert "floor of 4 steps" in printed
+
+
+def test_floor_counts_the_noise_once_and_the_token_work_per_step():
+    stages = {"initial noise (once per sample)": 10.0, "transformer": 3.0, "logits": 2.0}
+    assert scale.floor_ms(stages, 1) == 15.0 and scale.floor_ms(stages, 4) == 30.0
 
 
 def test_bench_scale_memory_worker_counts_matrices():
@@ -436,9 +443,32 @@ def test_bench_scale_stand_in_host():
     assert cond.shape == (1, 64, 64) and cond.prior is not None
 
 
-# ----- the proposed image2d drop-ins (measured by the benchmark, not applied) -------------------
+# ----- the fast matrix passes of the image2d head against their plain formulas ---------------
+def _reference_read(x, ab, mask0, mask1):
+    """The posterior of noise_aware_read with logsumexp, out of place."""
+    B, M, N = x.shape
+    var = 1.0 - ab
+    logits = (ab.sqrt() / var)[:, None, None] * x - (ab / (2 * var))[:, None, None]
+    valid1 = torch.ones(B, N, dtype=torch.bool) if mask1 is None else mask1
+    logits = logits.masked_fill(~valid1[:, None, :], float("-inf"))
+    slot = torch.log(valid1.sum(1).to(x.dtype))[:, None, None].expand(B, M, 1)
+    p = torch.exp(logits - torch.logsumexp(torch.cat([logits, slot], 2), 2, keepdim=True))
+    return p if mask0 is None else p.masked_fill(~mask0[:, :, None], 0.0)
+
+
+def _reference_moments(p, hw0, hw1, eps=1e-6):
+    """Forward and backward mean positions and masses with one reduction per quantity."""
+    from diffreg_plugin import embeddings2d as E
+
+    pos0, pos1 = E.grid_positions(hw0, dtype=p.dtype), E.grid_positions(hw1, dtype=p.dtype)
+    mass0, mass1 = p.sum(2), p.sum(1)
+    fwd = (torch.einsum("bmn,nk->bmk", p, pos1) + eps * pos0) / (mass0 + eps)[..., None]
+    back = (torch.einsum("bmn,mk->bnk", p, pos0) + eps * pos1) / (mass1 + eps)[..., None]
+    return fwd, mass0, back, mass1
+
+
 @pytest.mark.parametrize("masked", [False, True])
-def test_proposed_image2d_dropins_equal_the_originals(masked):
+def test_image2d_matrix_passes_equal_the_plain_formulas(masked):
     from diffreg_plugin import embeddings2d as E
 
     h0, w0, h1, w1 = 4, 5, 3, 6
@@ -451,42 +481,25 @@ def test_proposed_image2d_dropins_equal_the_originals(masked):
         mask1 = torch.ones(2, N, dtype=torch.bool)
         mask0[1, -5:], mask1[1, -6:] = False, False
     p = E.noise_aware_read(x, ab, mask0, mask1)
-    torch.testing.assert_close(
-        scale.proposed_noise_aware_read(x, ab, mask0, mask1), p, atol=1e-14, rtol=1e-12
-    )
-    for a, b in zip(
-        scale.proposed_expected_flow(p, (h0, w0), (h1, w1)), E.expected_flow(p, (h0, w0), (h1, w1))
-    ):
-        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-10)
+    torch.testing.assert_close(p, _reference_read(x, ab, mask0, mask1), atol=1e-14, rtol=1e-12)
+    fwd, mass0, back, mass1 = _reference_moments(p, (h0, w0), (h1, w1))
+    flow = E.expected_flow(p, (h0, w0), (h1, w1))
+    torch.testing.assert_close(flow.position.reshape(2, M, 2), fwd, atol=1e-10, rtol=1e-10)
+    torch.testing.assert_close(flow.confidence.reshape(2, M), mass0, atol=1e-12, rtol=1e-12)
     feats = torch.randn(2, M, 7, generator=_gen(2), dtype=torch.float64)
-    for a, b in zip(
-        scale.proposed_backward_warp(p, feats, (h0, w0), (h1, w1), mask0),
-        E.backward_warp(p, feats, (h0, w0), (h1, w1), mask0),
-    ):
-        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-10)
+    warp = E.backward_warp(p, feats, (h0, w0), (h1, w1), mask0)
+    torch.testing.assert_close(warp.position.reshape(2, N, 2), back, atol=1e-10, rtol=1e-10)
+    torch.testing.assert_close(warp.mass.reshape(2, N), mass1, atol=1e-12, rtol=1e-12)
 
 
-def test_proposed_image2d_patch_is_restored_and_equal():
+def test_noise_aware_read_keeps_its_input_and_its_gradient():
     from diffreg_plugin import embeddings2d as E
-    from diffreg_plugin.denoisers import image2d as I
 
-    originals = (I.noise_aware_read, E.expected_flow, E.backward_warp, I.Image2DDenoiser.logits)
-    with torch.random.fork_rng():
-        torch.manual_seed(0)
-        head = create_denoiser("image2d", feat_dim=8, d_model=16, n_layers=2).eval().double()
-    h, w = 4, 5
-    cond = MatchingCondition(
-        torch.randn(1, h * w, 8, generator=_gen(1), dtype=torch.float64),
-        torch.randn(1, h * w, 8, generator=_gen(2), dtype=torch.float64),
-        extras={"hw0_c": (h, w), "hw1_c": (h, w)},
-    )
-    ref = head.sample(cond, num_steps=2, generator=_gen(3)).matrix
-    with scale.proposed_image2d():
-        got = head.sample(cond, num_steps=2, generator=_gen(3)).matrix
-    assert (
-        I.noise_aware_read,
-        E.expected_flow,
-        E.backward_warp,
-        I.Image2DDenoiser.logits,
-    ) == originals
-    torch.testing.assert_close(got, ref, atol=1e-10, rtol=1e-8)
+    x = torch.randn(1, 6, 5, generator=_gen(3), dtype=torch.float64, requires_grad=True)
+    ab = torch.tensor([0.7], dtype=torch.float64)
+    before = x.detach().clone()
+    weights = torch.randn(1, 6, 5, generator=_gen(4), dtype=torch.float64)
+    (grad,) = torch.autograd.grad((E.noise_aware_read(x, ab) * weights).sum(), x)
+    (ref,) = torch.autograd.grad((_reference_read(x, ab, None, None) * weights).sum(), x)
+    assert torch.equal(x.detach(), before)
+    torch.testing.assert_close(grad, ref, atol=1e-12, rtol=1e-10)

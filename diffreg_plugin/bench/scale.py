@@ -253,123 +253,6 @@ def capture_condition(host: nn.Module, images: tuple[Tensor, Tensor]) -> Matchin
     return captured["cond"]
 
 
-# ----- proposed drop-ins for the image2d head (not applied to the library) ---------------------
-# The image2d head's matrix-sized stages live in embeddings2d.py and image2d.py (other owners).
-# These drop-ins compute the same values with fewer passes over the (M, N) matrix; the benchmark
-# measures the head with them patched in (``proposed_image2d``), so their owners can judge the
-# gain. tests/test_scale.py checks them against the originals.
-def proposed_noise_aware_read(
-    x_t: Tensor, alpha_bar: Tensor, mask0: Optional[Tensor] = None, mask1: Optional[Tensor] = None
-) -> Tensor:
-    """:func:`~diffreg_plugin.embeddings2d.noise_aware_read` in one working matrix.
-
-    ``p = exp(l - peak) / (sum exp(l - peak) + exp(slot - peak))`` (the same posterior as
-    ``exp(l - lse)``), built in place: 7 passes and one exp instead of about 13 and two.
-    """
-    B, M, N = x_t.shape
-    cdtype = torch.promote_types(x_t.dtype, torch.float32)
-    ab = alpha_bar.to(device=x_t.device, dtype=torch.float64)
-    var = (1.0 - ab).clamp_min(1e-12)
-    slope = (ab.sqrt() / var).to(cdtype)[:, None, None]
-    offset = (ab / (2.0 * var)).to(cdtype)[:, None, None]
-    p = torch.mul(x_t.to(cdtype), slope).sub_(offset)  # a new matrix: x_t is not touched
-    valid1 = torch.ones(B, N, dtype=torch.bool, device=x_t.device) if mask1 is None else mask1
-    if not bool(valid1.all()):
-        p.masked_fill_(~valid1[:, None, :], float("-inf"))
-    slot = torch.log(valid1.sum(1).clamp_min(1).to(cdtype))[:, None, None]
-    peak = torch.maximum(p.amax(2, keepdim=True), slot)  # finite: the slot is
-    p = p.sub_(peak).exp_()
-    denom = p.sum(2, keepdim=True) + torch.exp(slot - peak)
-    p = p.div_(denom) if not p.requires_grad else p / denom
-    if mask0 is not None and not bool(mask0.all()):
-        invalid = ~mask0[:, :, None]
-        p = p.masked_fill_(invalid, 0.0) if not p.requires_grad else p.masked_fill(invalid, 0.0)
-    return p
-
-
-def proposed_expected_flow(p: Tensor, hw0, hw1, eps: float = 1e-6):
-    """:func:`~diffreg_plugin.embeddings2d.expected_flow` with one product ``p @ [y, |y|^2, 1]``
-    instead of three reads of ``p``."""
-    from ..embeddings2d import GridFlow, _check_matrix, grid_positions
-
-    h0, w0, h1, w1 = _check_matrix(p, hw0, hw1)
-    B = p.shape[0]
-    pos0 = grid_positions((h0, w0), p.device, p.dtype)
-    pos1 = grid_positions((h1, w1), p.device, p.dtype)
-    basis = torch.cat([pos1, (pos1 * pos1).sum(-1, keepdim=True), torch.ones_like(pos1[:, :1])], 1)
-    moments = p @ basis  # (B, M, 4): sum p y, sum p |y|^2, sum p
-    mass = moments[..., 3]
-    position = (moments[..., :2] + eps * pos0) / (mass + eps)[..., None]
-    var = (moments[..., 2] + eps * (pos0 * pos0).sum(-1)) / (mass + eps) - (position**2).sum(-1)
-    spread = var.clamp_min(0.0).sqrt()
-    return GridFlow(
-        position.reshape(B, h0, w0, 2),
-        (position - pos0).reshape(B, h0, w0, 2),
-        mass.reshape(B, h0, w0),
-        spread.reshape(B, h0, w0),
-    )
-
-
-def proposed_backward_warp(p: Tensor, feats0: Tensor, hw0, hw1, mask0=None, eps: float = 1e-6):
-    """:func:`~diffreg_plugin.embeddings2d.backward_warp` with one product ``p^T @ [x, 1]``."""
-    from ..embeddings2d import BackwardWarp, _check_matrix, grid_positions
-
-    h0, w0, h1, w1 = _check_matrix(p, hw0, hw1)
-    B, M, C = feats0.shape
-    if M != p.shape[1] or B != p.shape[0]:
-        raise ValueError(f"feats0: expected shape ({p.shape[0]}, {p.shape[1]}, C), got {(B, M, C)}")
-    pos0 = grid_positions((h0, w0), p.device, p.dtype)
-    pos1 = grid_positions((h1, w1), p.device, p.dtype)
-    moments = p.transpose(1, 2) @ torch.cat([pos0, torch.ones_like(pos0[:, :1])], 1)  # (B, N, 3)
-    mass = moments[..., 2]
-    position = (moments[..., :2] + eps * pos1) / (mass + eps)[..., None]
-    scale = position.new_tensor([2.0 / max(w0 - 1, 1), 2.0 / max(h0 - 1, 1)])
-    grid = (position * scale - 1.0).reshape(B, h1, w1, 2).to(feats0.dtype)
-    valid = feats0.new_ones(B, M, 1) if mask0 is None else mask0[..., None].to(feats0.dtype)
-    source = torch.cat([feats0 * valid, valid], dim=-1).transpose(1, 2).reshape(B, C + 1, h0, w0)
-    sampled = nn.functional.grid_sample(
-        source, grid, mode="bilinear", padding_mode="zeros", align_corners=True
-    ).permute(0, 2, 3, 1)
-    weight = sampled[..., C:]
-    features = sampled[..., :C] / weight.clamp_min(1e-6)
-    return BackwardWarp(
-        features,
-        position.reshape(B, h1, w1, 2),
-        (pos1 - position).reshape(B, h1, w1, 2),
-        mass.reshape(B, h1, w1),
-    )
-
-
-def proposed_image2d_logits(self, tokens, cond) -> Tensor:
-    """``Image2DDenoiser.logits`` with the scale folded into f0 (M x d, not M x N, products)."""
-    import math
-
-    scale = self.log_logit_scale.exp() / math.sqrt(self.config.d_model)
-    return (self.out0(tokens.tok0) * scale) @ self.out1(tokens.tok1).transpose(1, 2)
-
-
-@contextlib.contextmanager
-def proposed_image2d() -> Iterator[None]:
-    """Patch the proposed drop-ins into the image2d head for the duration (restored after)."""
-    from .. import embeddings2d
-    from ..denoisers import image2d
-
-    patches = [
-        (image2d, "noise_aware_read", proposed_noise_aware_read),
-        (embeddings2d, "expected_flow", proposed_expected_flow),
-        (embeddings2d, "backward_warp", proposed_backward_warp),
-        (image2d.Image2DDenoiser, "logits", proposed_image2d_logits),
-    ]
-    saved = [(owner, name, owner.__dict__[name]) for owner, name, _ in patches]
-    try:
-        for owner, name, value in patches:
-            setattr(owner, name, value)
-        yield
-    finally:
-        for owner, name, value in saved:
-            setattr(owner, name, value)
-
-
 # ----- 1. overhead ------------------------------------------------------------------------------
 def bench_overhead(
     host: nn.Module, heads: dict[str, MatchingMatrixDenoiser], images, repeats: int
@@ -381,15 +264,12 @@ def bench_overhead(
         with torch.no_grad():
             host({"image0": images[0], "image1": images[1]})
 
-    def wrapped(
-        head: MatchingMatrixDenoiser, steps: int, warm: bool, proposed: bool = False
-    ) -> Callable[[], None]:
+    def wrapped(head: MatchingMatrixDenoiser, steps: int, warm: bool) -> Callable[[], None]:
         def call() -> None:
             kwargs = {"init": "prior"} if warm else {}
             wrap(host, "eloftr", head, eval_mode="shadow", num_steps=steps, sample_kwargs=kwargs)
             try:
-                with proposed_image2d() if proposed else contextlib.nullcontext():
-                    plain()
+                plain()
             finally:
                 unwrap(host)
 
@@ -400,9 +280,6 @@ def bench_overhead(
         for warm in (False, True):
             for steps in STEPS:
                 fns[f"{name}|{'warm' if warm else 'noise'}|{steps}"] = wrapped(head, steps, warm)
-    if "image2d" in heads:
-        for steps in STEPS:
-            fns[f"image2d (proposed)|noise|{steps}"] = wrapped(heads["image2d"], steps, False, True)
     times = interleaved(fns, repeats)
     host_ms = times["host"]
     rows = []
@@ -463,6 +340,9 @@ def bench_stages(head: MatchingMatrixDenoiser, cond: MatchingCondition, repeats:
     def forward() -> None:
         head(x, t, cond)
 
+    def noise() -> None:
+        sample_noise((B, M, N), head.config.noise, generator=torch.Generator().manual_seed(1))
+
     def cacheable() -> None:
         # the part of the embedding that depends on the condition only (the same every step)
         if hasattr(head, "input"):  # image2d: standardise + one shared input projection
@@ -483,6 +363,7 @@ def bench_stages(head: MatchingMatrixDenoiser, cond: MatchingCondition, repeats:
         "logits": logits,
         "projection": project,
         "sampler step": step,
+        "initial noise (once per sample)": noise,
     }
     with torch.no_grad():
         times = {name: [] for name in [*stages, "whole step (forward)"]}
@@ -695,8 +576,6 @@ def run(
     if "stages" in parts:
         note("stages of one denoise step")
         result["stages"] = {k: bench_stages(h, cond, repeats) for k, h in heads.items()}
-        with proposed_image2d():
-            result["stages"]["image2d (proposed)"] = bench_stages(heads["image2d"], cond, repeats)
     if "sinkhorn" in parts:
         note("sinkhorn: exp vs log vs POT")
         sizes = settings["sinkhorn_sizes"]
@@ -745,6 +624,14 @@ def evaluate_goals(result: dict) -> dict:
     return goals
 
 
+def floor_ms(stages: dict, steps: int) -> float:
+    """A lower bound of ``steps`` sampling steps: the noise draw and the token-sized work
+    (transformer and the logits product) only, as if every other pass over the (M, N) matrix
+    (read, warp, projection, update) were free."""
+    work = stages["transformer"] + stages["logits"]
+    return stages["initial noise (once per sample)"] + steps * work
+
+
 def format_report(result: dict) -> str:
     """Markdown tables of a result dict."""
     lines = [
@@ -786,6 +673,13 @@ def format_report(result: dict) -> str:
                 + " | ".join(f"{s[name]:.0f}" for s in result["stages"].values())
                 + " |"
             )
+        lines += ["", "floor of 4 steps: noise + 4 x (transformer + logits), no other pass:"]
+        for head, st in result["stages"].items():
+            floor = floor_ms(st, 4)
+            bound = ""
+            if "overhead" in result:
+                bound = f", ratio >= {1 + floor / result['overhead']['host_ms']:.2f}"
+            lines.append(f"  {head}: {floor:.0f} ms{bound}")
     if "sinkhorn" in result:
         lines += [
             "",

@@ -48,6 +48,7 @@ from ..registry import DENOISERS, PROJECTIONS
 __all__ = ["Image2DConfig", "Image2DDenoiser"]
 
 INPUT_READS = ("noise_aware", "projection")
+_TOKENS = "_image2d_feature_tokens"  # the extras key of the tokens cached by prepare()
 
 
 # ----- the head -----------------------------------------------------------------------------------
@@ -184,13 +185,26 @@ class Image2DDenoiser(MatchingMatrixDenoiser):
         super().check_condition(cond)
         grid_sizes(cond)
 
-    # ----- the three stages -------------------------------------------------------------------
-    def embed(self, p_t: Tensor, t: Tensor, cond: MatchingCondition) -> Tokens:
-        """Feature tokens plus the grid warp of ``p_t`` (B, M, N) (and of ``t`` (B,) if enabled)."""
+    def prepare(self, cond: MatchingCondition) -> MatchingCondition:
+        """``cond`` with the feature tokens (standardised, projected) cached for sampling."""
+        if torch.is_grad_enabled():
+            return cond  # cached tokens would carry no gradient
+        return dataclasses.replace(
+            cond, extras={**cond.extras, _TOKENS: self._feature_tokens(cond)}
+        )
+
+    def _feature_tokens(self, cond: MatchingCondition) -> Tokens:
         f0, f1 = cond.feats0, cond.feats1
         if self.config.standardize:
             f0, f1 = standardize(f0, cond.mask0), standardize(f1, cond.mask1)
-        tokens = Tokens(self.input(f0), self.input(f1))
+        return Tokens(self.input(f0), self.input(f1))
+
+    # ----- the three stages -------------------------------------------------------------------
+    def embed(self, p_t: Tensor, t: Tensor, cond: MatchingCondition) -> Tokens:
+        """Feature tokens plus the grid warp of ``p_t`` (B, M, N) (and of ``t`` (B,) if enabled)."""
+        cached = cond.extras.get(_TOKENS)
+        use_cache = cached is not None and not torch.is_grad_enabled()
+        tokens = cached if use_cache else self._feature_tokens(cond)
         if self.time is not None:
             emb = self.time(t)[:, None].to(tokens.tok0.dtype)
             tokens = Tokens(tokens.tok0 + emb, tokens.tok1 + emb)
@@ -204,6 +218,6 @@ class Image2DDenoiser(MatchingMatrixDenoiser):
 
     def logits(self, tokens: Tokens, cond: MatchingCondition) -> Tensor:
         """``<W0 f0, W1 f1> / sqrt(d)`` times the learnable inverse temperature, (B, M, N)."""
-        f0, f1 = self.out0(tokens.tok0), self.out1(tokens.tok1)
         scale = self.log_logit_scale.exp() / math.sqrt(self.config.d_model)
-        return (f0 @ f1.transpose(1, 2)) * scale
+        # the scale on the (M, d) side, not on the (M, N) product: one pass fewer
+        return (self.out0(tokens.tok0) * scale) @ self.out1(tokens.tok1).transpose(1, 2)
