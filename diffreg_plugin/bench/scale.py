@@ -306,8 +306,17 @@ def bench_overhead(
 
 
 # ----- 2. stages --------------------------------------------------------------------------------
-def bench_stages(head: MatchingMatrixDenoiser, cond: MatchingCondition, repeats: int) -> dict:
-    """Median time of each stage of one denoise step at t = 500 (and of the whole step)."""
+def bench_stages(
+    head: MatchingMatrixDenoiser,
+    cond: MatchingCondition,
+    repeats: int,
+    host: Optional[Callable[[], object]] = None,
+) -> dict:
+    """Median time of each stage of one denoise step at t = 500 (and of the whole step).
+
+    ``host``: the host's forward, timed in the same rounds (key "host forward"), so that the
+    floor of :func:`floor_ms` compares with a host time measured under the same load.
+    """
     from ..diffusion import DDIMSampler, sample_noise
 
     B, M, N = cond.shape
@@ -365,6 +374,8 @@ def bench_stages(head: MatchingMatrixDenoiser, cond: MatchingCondition, repeats:
         "sampler step": step,
         "initial noise (once per sample)": noise,
     }
+    if host is not None:
+        stages["host forward"] = host
     with torch.no_grad():
         times = {name: [] for name in [*stages, "whole step (forward)"]}
         for _ in range(repeats + 1):  # the first round is the warm-up
@@ -575,7 +586,14 @@ def run(
         result["overhead"] = bench_overhead(model, heads, images, repeats)
     if "stages" in parts:
         note("stages of one denoise step")
-        result["stages"] = {k: bench_stages(h, cond, repeats) for k, h in heads.items()}
+
+        def host_forward() -> None:
+            with torch.no_grad():
+                model({"image0": images[0], "image1": images[1]})
+
+        result["stages"] = {
+            k: bench_stages(h, cond, repeats, host_forward) for k, h in heads.items()
+        }
     if "sinkhorn" in parts:
         note("sinkhorn: exp vs log vs POT")
         sizes = settings["sinkhorn_sizes"]
@@ -676,10 +694,11 @@ def format_report(result: dict) -> str:
         lines += ["", "floor of 4 steps: noise + 4 x (transformer + logits), no other pass:"]
         for head, st in result["stages"].items():
             floor = floor_ms(st, 4)
-            bound = ""
-            if "overhead" in result:
-                bound = f", ratio >= {1 + floor / result['overhead']['host_ms']:.2f}"
-            lines.append(f"  {head}: {floor:.0f} ms{bound}")
+            host_ms = st["host forward"]
+            lines.append(
+                f"  {head}: {floor:.0f} ms against a host forward of {host_ms:.0f} ms in the same "
+                f"rounds: ratio >= {1 + floor / host_ms:.2f}"
+            )
     if "sinkhorn" in result:
         lines += [
             "",
