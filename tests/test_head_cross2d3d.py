@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from learning import loss_before_and_after
 
 import diffreg_plugin.denoisers.cross2d3d  # noqa: F401  (registers cross2d3d)
 import diffreg_plugin.embeddings2d3d  # noqa: F401  (registers the 2D-3D embeddings)
@@ -513,24 +514,5 @@ def learning_batch(g, B=8, M=16, C=16):
 @pytest.mark.parametrize("name", EMBEDDING_NAMES)
 def test_cross2d3d_learns_small_problems(name):
     head = small_head(name, feat_dim=16, feat_dim1=16, d_model=32, n_layers=2, n_heads=2)
-    g = torch.Generator().manual_seed(0)
-    held_out = [learning_batch(g) for _ in range(2)]
-    t_eval = torch.tensor([50, 150, 250, 350, 450, 550, 650, 750])
-
-    def evaluate():
-        with torch.no_grad():
-            gen = torch.Generator().manual_seed(123)
-            return sum(head.training_loss(c, y, t=t_eval, generator=gen).loss.item()
-                       for c, y in held_out) / len(held_out)  # fmt: skip
-
-    before = evaluate()
-    opt = torch.optim.Adam(head.parameters(), lr=3e-3)
-    for _ in range(60):
-        cond, target = learning_batch(g)
-        loss = head.training_loss(cond, target, generator=g).loss
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(head.parameters(), 1.0)
-        opt.step()
-    after = evaluate()
+    before, after = loss_before_and_after(head, learning_batch)
     assert after < 0.6 * before, (before, after)

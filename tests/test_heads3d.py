@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+from learning import loss_before_and_after
 
 import diffreg_plugin.denoisers.rigid3d  # noqa: F401  (registers rigid3d / deformable3d)
 import diffreg_plugin.embeddings3d  # noqa: F401  (registers procrustes_rotary / flow_rotary)
@@ -377,24 +378,5 @@ def rigid_batch(g, B=8, M=24, C=16):
 
 def test_rigid3d_learns_small_rigid_problems():
     head = small_head(feat_dim=16, d_model=48, n_layers=2, n_heads=2, voxel_size=0.1)
-    g = torch.Generator().manual_seed(0)
-    held_out = [rigid_batch(g) for _ in range(2)]
-    t_eval = torch.tensor([50, 150, 250, 350, 450, 550, 650, 750])
-
-    def evaluate():
-        with torch.no_grad():
-            gen = torch.Generator().manual_seed(123)
-            return sum(head.training_loss(c, y, t=t_eval, generator=gen).loss.item()
-                       for c, y in held_out) / len(held_out)  # fmt: skip
-
-    before = evaluate()
-    opt = torch.optim.Adam(head.parameters(), lr=3e-3)
-    for _ in range(60):
-        cond, target = rigid_batch(g)
-        loss = head.training_loss(cond, target, generator=g).loss
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(head.parameters(), 1.0)
-        opt.step()
-    after = evaluate()
+    before, after = loss_before_and_after(head, rigid_batch)
     assert after < 0.6 * before, (before, after)
