@@ -52,6 +52,20 @@ standard configs) is used. ``threshold=<float>`` overrides both; the host's ``th
 for the duration of the call and restored. In validation the host's loss then also reads the
 refined matrix. ``eval_mode="shadow"``: the host's values stay, the refined matrix is stored as
 ``data['conf_matrix_diffreg']``.
+
+Reliability (what the tap checks; it runs after the host's ``coarse_matching``, so an input the
+host itself rejects or crashes on, e.g. a colour image in ELoFTR's backbone, fails there first):
+``feat_c0``/``feat_c1`` not (B, L, C), or ``feat_c1`` with another B or C than ``feat_c0``;
+features with NaN / Inf (the message points at the images); ``data['hw0_c'/'hw1_c']`` missing or
+with ``h * w`` different from L; masks that are neither (B, L) nor a (B, h, w) coarse mask with
+L cells (e.g. a mask at the image resolution); ``data['conf_matrix']`` missing or not
+(B, L0, L1); a NaN in the host's probability matrix; ``data['scale0'/'scale1']`` not (B, 2) or
+(B,); a ground truth that is not (B, L0, L1): each raises a ValueError (TypeError for a wrong
+type) naming the argument or key and the expected shape. Masks may be bool or 0/1. Documented
+outcomes: any grid size works with the ``image2d`` head (also grids smaller than its aggregation
+size, e.g. 1 x 1 or 3 x 5 cells); an item whose mask is all False, a constant image or a grid with
+no cell inside the host's ``border_rm`` gives no matches and no NaN; an empty grid (L = 0) gives an
+empty condition. A float64 host with a float32 head is not supported (cast one of them).
 """
 
 from __future__ import annotations
@@ -63,6 +77,7 @@ from typing import Any, NamedTuple, Optional, Sequence
 import torch
 from torch import Tensor, nn
 
+from diffreg_plugin._checks import check_finite, is_tracing
 from diffreg_plugin.api import MatchingCondition
 from diffreg_plugin.projections import dual_softmax
 from diffreg_plugin.registry import ADAPTERS
@@ -256,6 +271,18 @@ class _CoarseMatchingAdapter(Adapter):
             if not isinstance(feat, Tensor) or feat.dim() != 3:
                 shape = tuple(feat.shape) if isinstance(feat, Tensor) else type(feat).__name__
                 raise ValueError(f"{name}: expected coarse features (B, L, C), got {shape}")
+        if feat_c1.shape[0] != feat_c0.shape[0] or feat_c1.shape[2] != feat_c0.shape[2]:
+            raise ValueError(
+                f"feat_c1: expected (B, L1, C) with B={feat_c0.shape[0]} and C="
+                f"{feat_c0.shape[2]} (those of feat_c0), got {tuple(feat_c1.shape)}"
+            )
+        for side, feat in ((0, feat_c0), (1, feat_c1)):
+            if feat.is_floating_point() and not is_tracing() and feat.numel():
+                if not bool(torch.isfinite(feat).all()):
+                    raise ValueError(
+                        f"feat_c{side}: the host's coarse features contain NaN or Inf (check "
+                        f"data['image{side}'] for NaN / Inf pixels, or a diverged host)"
+                    )
         B, L0, L1 = feat_c0.shape[0], feat_c0.shape[1], feat_c1.shape[1]
         hw0_c = _grid_size(data, "hw0_c", L0)
         hw1_c = _grid_size(data, "hw1_c", L1)
@@ -273,6 +300,8 @@ class _CoarseMatchingAdapter(Adapter):
                 f"data['conf_matrix']: expected shape (B, L0, L1) = {(B, L0, L1)}, got {shape}"
             )
         prior, logits = normalise_prior(conf, mask0, mask1, self.prior)
+        # one read of the (B, L0, L1) matrix (a sum), not an elementwise isfinite
+        check_finite("data['conf_matrix'] (the host's coarse matrix, at valid entries)", prior)
         stride = self._stride(data, hw0_c)
         pos_dtype = dtype if dtype.is_floating_point else torch.float32
         pos0, pix0 = coarse_grid_positions(

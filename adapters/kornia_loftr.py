@@ -60,6 +60,18 @@ a probability like kornia's dual-softmax). ``eval_mode="shadow"`` leaves kornia'
 the refined matrix is in ``get_state(matcher).last_sample.matrix`` and its coarse matches (from
 ``get_coarse_match`` on a copy of ``_data``: ``b_ids``, ``mkpts0_c``, ``mkpts1_c``, ``mconf``,
 ...) in ``get_state(matcher).adapter.last_shadow``.
+
+Reliability: the taps run after kornia's backbone, so what kornia rejects fails inside kornia
+first: a colour image (kornia's LoFTR takes (B, 1, H, W)), images of different batch sizes
+(kornia's ValueError), coarse masks instead of full-resolution ``mask0``/``mask1`` (B, H, W),
+or float64 images with a float32 matcher. What reaches the taps is checked as by the ``eloftr``
+adapter (coarse features, grid sizes, masks, the host's matrix, NaN features with a pointer to
+the images, a ground truth that is not (B, L0, L1): a ValueError naming the argument or key and
+the expected shape). Documented outcomes: sides that are not multiples of 8 work (kornia rounds
+the coarse grid up; a given ``conf_matrix_gt`` must use those grids, ``ceil(H / 8) * ceil(W / 8)``
+cells; kornia's ``spvs_coarse`` from depth and pose needs multiples of 8 and says so); tiny images
+(a single coarse cell, e.g. 5 x 5 pixels) and constant images run without NaN and may give no
+matches (empty ``keypoints0/1`` (0, 2)).
 """
 
 from __future__ import annotations

@@ -266,6 +266,14 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
                     f"{name}: expected {width} channels (the head's feat_dim), got shape "
                     f"{tuple(feats.shape)}"
                 )
+        weight = next((p for p in self.parameters() if p.is_floating_point()), None)
+        if weight is not None and cond.dtype != weight.dtype and not _autocast_on(cond.device):
+            # torch would fail deep inside the first layer ("mixed dtype")
+            raise ValueError(
+                f"feats0/feats1: dtype {cond.dtype} differs from the head's parameters "
+                f"({weight.dtype}); cast the features, convert the head with "
+                f"head.to({cond.dtype}), or run under torch.autocast"
+            )
 
     def prepare(self, cond: MatchingCondition) -> MatchingCondition:
         """Condition-only work shared by every step of one :meth:`sample` call.
@@ -445,6 +453,15 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
             raise ValueError(
                 f"t: timesteps must lie in [0, {T}), got [{int(t.min())}, {int(t.max())}]"
             )
+
+
+def _autocast_on(device: torch.device) -> bool:
+    try:
+        return torch.is_autocast_enabled(device.type)
+    except TypeError:  # torch < 2.4: no device argument
+        if device.type == "cpu":
+            return torch.is_autocast_cpu_enabled()
+        return torch.is_autocast_enabled()
 
 
 def create_denoiser(

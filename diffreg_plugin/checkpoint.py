@@ -54,6 +54,7 @@ VERSION = 1
 #: Host classes a checkpoint may rebuild: name -> (module, class, config class).
 HOSTS: Dict[str, Tuple[str, str, str]] = {
     "lepard_host": ("diffreg_plugin.bench.lepard_host", "LepardHost", "LepardHostConfig"),
+    "eloftr_host": ("diffreg_plugin.bench.eloftr_host", "ELoFTRHost", "ELoFTRHostConfig"),
 }
 
 PathLike = Union[str, Path]

@@ -7,7 +7,9 @@
 runs ``rigid3d`` / ``nonrigid3d`` (``diffreg_plugin.bench.registration3d.main``) or the
 synthetic ``permutation`` problem (``diffreg_plugin.bench.demo.main_permutation``);
 ``diffreg register SRC TGT`` registers two point cloud files with the shipped weights
-(``diffreg_plugin.bench.registration3d.main_register``). Heavy modules (torch, the built-ins)
+(``diffreg_plugin.bench.registration3d.main_register``); ``diffreg match IMG0 IMG1`` matches
+two image files with the shipped 2D weights and draws the matches
+(``diffreg_plugin.bench.match2d.main``). Heavy modules (torch, the built-ins)
 are imported inside the subcommands, so ``diffreg --help`` stays fast.
 """
 
@@ -55,7 +57,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``diffreg`` (``plugins``, ``bench``, ``bench-ops``, ``demo``,
-    ``register``)."""
+    ``register``, ``match``)."""
     parser = argparse.ArgumentParser(
         prog=PROG,
         description="Diff-Reg denoising heads over matching matrices for existing matchers.",
@@ -164,10 +166,14 @@ def build_parser() -> argparse.ArgumentParser:
         "steps=1, steps=k, warm start) and a classical baseline, on 3DMatch/3DLoMatch-like or "
         "4DMatch/4DLoMatch-like pairs. permutation: the synthetic permutation problem. "
         "cross2d3d: 2D-3D registration (2D3D-MATR-style host, Diff-Reg heads, SIFT + PnP) on the "
-        "real Middlebury motorcycle pair.",
+        "real Middlebury motorcycle pair. image2d: 2D image matching (ELoFTR-style host, the "
+        "image2d head, SIFT + RANSAC) on held-out homography pairs of real photos and the "
+        "Middlebury motorcycle stereo pair, with paired bootstrap confidence intervals.",
     )
     task.add_argument(
-        "task", choices=("rigid3d", "nonrigid3d", "permutation", "cross2d3d"), help="benchmark"
+        "task",
+        choices=("rigid3d", "nonrigid3d", "permutation", "cross2d3d", "image2d"),
+        help="benchmark",
     )
     task.add_argument("--quick", action="store_true", help="tiny sizes and 1 seed, for CI")
     task.add_argument(
@@ -191,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         default=None,
         metavar="DIR",
-        help="rigid3d/nonrigid3d: save the first seed's models to DIR/<task>.pt",
+        help="rigid3d/nonrigid3d/image2d: save the first seed's models to DIR/<task>.pt",
     )
     task.set_defaults(handler=_cmd_bench)
 
@@ -232,6 +238,63 @@ def build_parser() -> argparse.ArgumentParser:
     )
     register.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     register.set_defaults(handler=_cmd_register)
+
+    match = commands.add_parser(
+        "match",
+        help="match two image files with the shipped (or given) 2D weights and draw the matches",
+        description="Match IMG0 and IMG1 (PNG, JPEG, ...; colour is converted to grayscale) with "
+        "an ELoFTR-style host and its image2d Diff-Reg head; print the number of matches and "
+        "write a PNG of both images with the matches coloured by confidence. Exit status 1 "
+        "when no match passes the threshold, 2 on bad input.",
+    )
+    match.add_argument("img0", type=Path, help="first image file")
+    match.add_argument("img1", type=Path, help="second image file")
+    match.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="a local checkpoint with 'host' and 'head' (default: the shipped weights)",
+    )
+    match.add_argument(
+        "--steps", type=_positive_int, default=None, metavar="K", help="sampling steps"
+    )
+    match.add_argument(
+        "--warm", action="store_true", help="warm-start from the host's matrix (fewer steps)"
+    )
+    match.add_argument("--no-head", action="store_true", help="the host's own matches only")
+    match.add_argument(
+        "--threshold",
+        type=float,
+        default=None,
+        metavar="T",
+        help="coarse confidence threshold in [0, 1] (default: the host's, 0.2)",
+    )
+    match.add_argument(
+        "--resize",
+        type=int,
+        default=320,  # match2d.DEFAULT_RESIZE: the shipped weights were trained on 160 px crops
+        metavar="N",
+        help="resize so that the long side is at most N pixels, keeping the aspect ratio "
+        "(0 = keep the size; default: 320, near the scale the shipped weights were trained at)",
+    )
+    match.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    match.add_argument(
+        "--out",
+        type=Path,
+        default=Path("results/matches.png"),
+        metavar="FILE.png",
+        help="the figure (default: results/matches.png)",
+    )
+    match.add_argument(
+        "--matches",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help=".txt ('x0 y0 x1 y1 score' per match, pixels of the files) or .npz (kpts0, "
+        "kpts1, score, image0_hw, image1_hw)",
+    )
+    match.set_defaults(handler=_cmd_match)
     return parser
 
 
@@ -288,6 +351,8 @@ def _cmd_bench(args: argparse.Namespace) -> Any:
         run = _lazy_main("diffreg_plugin.bench.demo", "bench permutation", "main_permutation")
     elif args.task == "cross2d3d":
         run = _lazy_main("diffreg_plugin.bench.registration2d3d", "bench cross2d3d")
+    elif args.task == "image2d":
+        run = _lazy_main("diffreg_plugin.bench.matching2d", "bench image2d")
     else:
         run = _lazy_main("diffreg_plugin.bench.registration3d", f"bench {args.task}")
     return EXIT_ERROR if run is None else run(args)
@@ -295,6 +360,11 @@ def _cmd_bench(args: argparse.Namespace) -> Any:
 
 def _cmd_register(args: argparse.Namespace) -> Any:
     run = _lazy_main("diffreg_plugin.bench.registration3d", "register", "main_register")
+    return EXIT_ERROR if run is None else run(args)
+
+
+def _cmd_match(args: argparse.Namespace) -> Any:
+    run = _lazy_main("diffreg_plugin.bench.match2d", "match")
     return EXIT_ERROR if run is None else run(args)
 
 

@@ -221,11 +221,35 @@ def _hw(value: Any, name: str) -> tuple[int, int]:
 
 
 def _bool_mask(data: Mapping[str, Any], key: str, hw: tuple[int, int], B: int) -> Optional[Tensor]:
-    """data[key] (B, h, w) coarse padding mask as bool, or None when absent."""
+    """data[key] (B, h, w) coarse padding mask as bool, or None when absent.
+
+    Raises:
+        TypeError: not a tensor. ValueError: another shape than (B, h, w) (e.g. a mask at the
+            image resolution, or flattened), naming the key and the expected coarse shape.
+    """
     mask = data.get(key)
     if mask is None:
         return None
-    check_tensor(f"data[{key!r}]", mask, (B, hw[0], hw[1]))
+    name = f"data[{key!r}]"
+    if not isinstance(mask, Tensor):
+        raise TypeError(
+            f"{name}: expected the coarse padding mask, a tensor (B, H/8, W/8) = "
+            f"{(B, hw[0], hw[1])}, got {type(mask).__name__}"
+        )
+    if tuple(mask.shape) != (B, hw[0], hw[1]):
+        hint = ""
+        if mask.dim() == 3 and tuple(mask.shape[1:]) == (
+            hw[0] * COARSE_STRIDE,
+            hw[1] * COARSE_STRIDE,
+        ):
+            hint = (
+                " (this is a mask at the image resolution: the host reads one value per 8 x 8 "
+                "cell; pad_to_multiple() returns the coarse mask)"
+            )
+        raise ValueError(
+            f"{name}: expected the coarse padding mask (B, H/8, W/8) = {(B, hw[0], hw[1])} "
+            f"(bool or 0/1, True = valid), got {tuple(mask.shape)}{hint}"
+        )
     return mask.bool()
 
 
@@ -762,15 +786,41 @@ class FineMatching(nn.Module):
 
 
 # ----- the host -----------------------------------------------------------------------------------
+def _check_channels(name: str, image: Any, shape: str) -> None:
+    """A clear error for colour images and images without the batch/channel dims."""
+    if not isinstance(image, Tensor):
+        raise TypeError(f"{name}: expected a torch.Tensor {shape}, got {type(image).__name__}")
+    if image.dim() == 4 and image.shape[1] in (3, 4):
+        raise ValueError(
+            f"{name}: expected a grayscale image {shape}, got {tuple(image.shape)} "
+            f"({image.shape[1]} channels); convert colour images to gray first, e.g. "
+            "0.299 R + 0.587 G + 0.114 B"
+        )
+
+
 def _check_image(name: str, image: Any) -> Tensor:
-    check_tensor(name, image, (None, 1, None, None), floating=True)
+    """Validate one batch of images for :meth:`ELoFTRHost.forward`.
+
+    Raises:
+        TypeError: not a tensor. ValueError: naming ``data[name]``: not (B, 1, H, W) (colour
+            images get a conversion hint), an integer dtype, B = 0, sides that are not
+            positive multiples of 32, or NaN / Inf pixels (skipped while tracing).
+    """
+    label = f"data[{name!r}]"
+    _check_channels(label, image, "(B, 1, H, W)")
+    check_tensor(label, image, (None, 1, None, None), floating=True)
+    if image.shape[0] == 0:
+        raise ValueError(
+            f"{label}: expected a batch of at least one image, got {tuple(image.shape)}"
+        )
     H, W = image.shape[-2:]
     if H % SIZE_MULTIPLE or W % SIZE_MULTIPLE or H == 0 or W == 0:
         raise ValueError(
-            f"data[{name!r}]: image sides must be positive multiples of {SIZE_MULTIPLE} "
+            f"{label}: image sides must be positive multiples of {SIZE_MULTIPLE} "
             f"(ELoFTR's rule), got {H} x {W}; pad with pad_to_multiple(), which also returns "
-            "the padding mask for data['mask0'/'mask1']"
+            "the padding mask for data['mask0'/'mask1'] (match_pair() does both)"
         )
+    check_tensor(label, image, (None, 1, None, None), finite=True)
     return image
 
 
@@ -800,8 +850,21 @@ class ELoFTRHost(nn.Module):
         """Match a batch; returns None, every result is written into ``data`` (ELoFTR).
 
         Args:
-            data: ``image0``/``image1`` (B, 1, H, W) (sides multiples of 32); optional
-                ``mask0``/``mask1`` (B, H/8, W/8) coarse padding masks (True = valid).
+            data: ``image0``/``image1`` (B, 1, H, W) floating, grayscale (sides multiples of
+                32; the two images may differ in size, not in B); optional ``mask0``/``mask1``
+                (B, H/8, W/8) coarse padding masks (bool or 0/1, True = valid; both or neither).
+
+        Input handling: the images are cast to the dtype of the host's parameters (float64 or
+        half images work with a float32 host; the caller's tensors are not modified) and
+        standardised per image, so any intensity range works (a constant image becomes all
+        zeros). Raises a ValueError (TypeError for a non-tensor) naming the key and the
+        expected shape for: colour images (B, 3|4, H, W), missing batch/channel dims, integer
+        dtypes, B = 0, mismatched batch sizes, sides that are not multiples of 32, NaN / Inf
+        pixels, masks of another shape than (B, H/8, W/8) (e.g. at the image resolution) and one
+        mask without the other. Documented outcomes, never NaN: a constant or textureless image,
+        or an item whose mask is all False, gives no coarse matches (empty ``mkpts*``, ``mconf``
+        of shape (0, 2) / (0,)); so do grids with no cell inside ``border_rm`` (e.g. 32 x 32
+        images have 4 x 4 grids, 2 x 2 cells after border removal).
 
         Writes ``bs``, ``hw0_i``, ``hw1_i``, ``hw0_c``, ``hw1_c``, ``hw0_f``, ``hw1_f``,
         ``conf_matrix`` (B, L0, L1), the coarse matches (see
@@ -812,7 +875,12 @@ class ELoFTRHost(nn.Module):
         image1 = _check_image("image1", data.get("image1"))
         B = image0.shape[0]
         if image1.shape[0] != B:
-            raise ValueError(f"data['image1']: expected batch size {B}, got {image1.shape[0]}")
+            raise ValueError(
+                f"data['image1']: expected batch size {B} (that of data['image0']), got "
+                f"{image1.shape[0]}"
+            )
+        dtype = self.backbone.proj.weight.dtype
+        image0, image1 = image0.to(dtype), image1.to(dtype)  # copies only when the dtype differs
         data.update({"bs": B, "hw0_i": image0.shape[2:], "hw1_i": image1.shape[2:]})
         hw0_c = (image0.shape[2] // COARSE_STRIDE, image0.shape[3] // COARSE_STRIDE)
         hw1_c = (image1.shape[2] // COARSE_STRIDE, image1.shape[3] // COARSE_STRIDE)
@@ -1221,19 +1289,44 @@ def match_pair(
 
     Args:
         host: the matcher.
-        image0, image1: (1, H, W) or (1, 1, H, W), any size: padded to multiples of 32 with
-            the padding masks set (matches never fall in the padding).
-        threshold: coarse threshold for this call (None = ``coarse_matching.thr``).
+        image0, image1: grayscale (H, W), (1, H, W) or (1, 1, H, W), floating, any size of at
+            least 1 x 1: padded to multiples of 32 with the padding masks set (matches never
+            fall in the padding).
+        threshold: coarse threshold for this call, a finite number (None =
+            ``coarse_matching.thr``).
 
     Returns:
         The batch dict after the forward: ``mkpts0_f``, ``mkpts1_f`` (M, 2), ``mconf`` (M,),
         ``mkpts0_c``, ``mkpts1_c``, ``conf_matrix``, ...
+
+    Raises:
+        ValueError / TypeError naming ``image0`` / ``image1`` / ``threshold``: colour images
+        (3 or 4 channels, with a conversion hint), a batch of more than one pair, an integer
+        dtype, an empty side, NaN / Inf pixels; a threshold that is not a finite number.
+
+    Documented outcomes (no error, no NaN): images smaller than a few coarse cells (anything
+    under 8 x 8 pixels is one cell; with ``border_rm=1`` a side needs at least 3 cells, 17+
+    pixels) and constant images give no matches: ``mkpts*`` (0, 2), ``mconf`` (0,).
     """
+    if threshold is not None and (
+        isinstance(threshold, bool)
+        or not isinstance(threshold, (int, float))
+        or not math.isfinite(threshold)
+    ):
+        raise ValueError(f"threshold: expected a finite number or None, got {threshold!r}")
     images = []
     for name, img in (("image0", image0), ("image1", image1)):
+        if isinstance(img, Tensor) and img.dim() == 2:
+            img = img[None, None]
         if isinstance(img, Tensor) and img.dim() == 3:
             img = img[None]
+        _check_channels(name, img, "(H, W), (1, H, W) or (1, 1, H, W)")
         check_tensor(name, img, (1, 1, None, None), floating=True)
+        if img.shape[-2] == 0 or img.shape[-1] == 0:
+            raise ValueError(
+                f"{name}: expected an image of at least 1 x 1 pixels, got {tuple(img.shape)}"
+            )
+        check_tensor(name, img, (1, 1, None, None), finite=True)
         images.append(img)
     was_training = host.training
     saved_thr = host.coarse_matching.thr
