@@ -13,14 +13,6 @@ from diffreg_plugin.bench import data2d as D
 from diffreg_plugin.metrics import homography_corner_error
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)  # the 2 CPU cores are shared
-    yield
-    torch.set_num_threads(saved)
-
-
 def smooth_photo(seed: int = 0, size: int = 400) -> torch.Tensor:
     """A textured photo-like image (H, W) in [0, 1]: smoothed noise at two scales."""
     g = torch.Generator().manual_seed(seed)

@@ -27,14 +27,6 @@ TINY = dict(backbone="tiny", d_model=32, n_heads=2, n_layers=2, fine_dim=16, fin
             fine_layers=2, fine_window=5, train_pad_num_gt_min=8)  # fmt: skip
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)  # the 2 CPU cores are shared
-    yield
-    torch.set_num_threads(saved)
-
-
 def texture(seed: int, size: int = 256) -> torch.Tensor:
     g = torch.Generator().manual_seed(seed)
     fine = F.avg_pool2d(torch.rand(1, 1, size, size, generator=g), 3, 1, 1)

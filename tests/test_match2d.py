@@ -25,14 +25,6 @@ MIN_COARSE_8PX = 0.7
 MIN_MATCHES = 25
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)  # the 2 CPU cores are shared
-    yield
-    torch.set_num_threads(saved)
-
-
 def _save_png(image: torch.Tensor, path: Path, mode: str = "L") -> Path:
     gray = (image.clamp(0, 1).numpy() * 255).round().astype(np.uint8)
     img = PIL.fromarray(gray, mode="L")

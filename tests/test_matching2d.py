@@ -17,14 +17,6 @@ pytest.importorskip("skimage")
 pytest.importorskip("kornia")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)  # the 2 CPU cores are shared
-    yield
-    torch.set_num_threads(saved)
-
-
 # ----- helpers ------------------------------------------------------------------------------------
 def test_auc_rows_equals_the_metrics_auc():
     g = np.random.default_rng(0)

@@ -25,14 +25,6 @@ TINY = dict(backbone="tiny", d_model=32, n_heads=2, n_layers=2, fine_dim=16, fin
             fine_layers=1, fine_window=5, train_pad_num_gt_min=8)  # fmt: skip
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)  # the 2 CPU cores are shared
-    yield
-    torch.set_num_threads(saved)
-
-
 def rand(*shape: int, seed: int = 0) -> Tensor:
     return torch.rand(*shape, generator=torch.Generator().manual_seed(seed))
 
