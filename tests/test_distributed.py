@@ -164,14 +164,20 @@ def launch(tmp_path: Path) -> dict:
     }
 
 
+# Builds of torch without distributed support (some macOS/Windows wheels) cannot run these.
+needs_gloo = pytest.mark.skipif(
+    not (torch.distributed.is_available() and torch.distributed.is_gloo_available()),
+    reason="torch.distributed with the gloo backend is not available",
+)
+
+
 @pytest.fixture(scope="module")
 def ddp_results(tmp_path_factory) -> dict:
-    if not torch.distributed.is_available() or not torch.distributed.is_gloo_available():
-        pytest.skip("torch.distributed with the gloo backend is not available")
     return launch(tmp_path_factory.mktemp("ddp"))
 
 
 # ----- the tests --------------------------------------------------------------------------------
+@needs_gloo
 @pytest.mark.parametrize("scenario", SCENARIOS)
 def test_ddp_ranks_agree_and_equal_the_single_process_reference(ddp_results, scenario):
     results = [ddp_results[(scenario, r)] for r in range(WORLD)]
@@ -205,12 +211,11 @@ def test_reference_noise_differs_per_rank():
     assert torch.equal(drp.pop_diffusion_loss(host).detach(), losses[0])  # reproducible
 
 
+@needs_gloo
 def test_batch_without_ground_truth_under_a_process_group(tmp_path):
     """In a (1-process) group a batch without ground truth leaves a connected zero pending."""
     import torch.distributed as dist
 
-    if not dist.is_available() or not dist.is_gloo_available():
-        pytest.skip("torch.distributed with the gloo backend is not available")
     host, loss_fn, _ = build(0, "partial_gt")
     data = batch(1, 1, "partial_gt")  # has no HEAD_GT_KEY
     host(dict(data))

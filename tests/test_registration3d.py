@@ -278,3 +278,15 @@ def test_cli_bench_dispatch_and_options(monkeypatch, tmp_path, capsys):
     assert json.loads((tmp_path / "bench_permutation.json").read_text())["seed_seen"] == 5
     args = parser.parse_args(["register", "a.xyz", "b.ply", "--nonrigid", "--steps", "3"])
     assert args.nonrigid and args.steps == 3 and args.checkpoint is None and not args.warm
+
+
+def test_jsonable_gives_strict_json_for_every_runner():
+    import json
+
+    import numpy as np
+
+    from diffreg_plugin.bench.reporting import jsonable
+
+    value = {1: (np.float32(0.5), float("nan"), float("inf"), -float("inf"), np.int64(3))}
+    text = json.dumps(jsonable(value), allow_nan=False)  # raises on NaN / inf left in
+    assert json.loads(text) == {"1": [0.5, None, "inf", "-inf", 3]}

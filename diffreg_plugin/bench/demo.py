@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from . import permutation
+from .reporting import jsonable
 
 # Example pairs per test preset (two presets per task); quick mode uses fewer.
 EXAMPLES = 4
@@ -212,7 +213,7 @@ def main(args: argparse.Namespace) -> int:
         torch.set_num_threads(previous)
     report["wall_clock_s"] = time.perf_counter() - start
     path = out / "demo_3d.json"
-    path.write_text(json.dumps(r3d._jsonable(report), indent=1))
+    path.write_text(json.dumps(jsonable(report), indent=1))
     written = [path]
     try:
         from . import figures

@@ -91,6 +91,7 @@ from .eloftr_host import (
     spvs_coarse,
     train_host,
 )
+from .reporting import Progress, jsonable
 
 __all__ = [
     "CI_METRICS",
@@ -448,13 +449,14 @@ def train_variant(
     head = None if variant == "host_alone" else build_head(cfg, seed, variant == "remedy")
     if head is not None:
         wrap(host, "eloftr", head, loss_module=loss_fn, seed=seed)
-    bar = _Progress(cfg.iterations, f"image2d seed {seed}: train {variant}", progress)
+    bar = Progress(cfg.iterations, f"image2d seed {seed}: train {variant}", progress)
     start = time.perf_counter()
     history = train_host(
         host, loss_fn, lambda k: dict(batches[k]), cfg.iterations, lr=cfg.lr,
         weight_decay=cfg.weight_decay, warmup=cfg.warmup, clip=1.0,
         callback=lambda k, s: bar.update(f"loss {s['loss']:.3f}"),
     )  # fmt: skip
+    bar.close()
     seconds = time.perf_counter() - start
     if head is not None:
         head = unwrap(host)
@@ -682,22 +684,6 @@ def thresholds(cfg: Matching2DConfig) -> Dict[str, Any]:
 
 
 # ----- the runner ---------------------------------------------------------------------------------
-class _Progress:
-    """A line every ~10 % on stderr; silent when disabled."""
-
-    def __init__(self, total: int, label: str, enabled: bool) -> None:
-        self.total, self.label, self.enabled, self.done = total, label, enabled, 0
-        self.start = time.perf_counter()
-
-    def update(self, postfix: Optional[str] = None) -> None:
-        self.done += 1
-        if self.enabled and (self.done == self.total or self.done % max(1, self.total // 10) == 0):
-            extra = f" ({postfix})" if postfix else ""
-            print(f"{self.label}: {self.done}/{self.total}, "
-                  f"{time.perf_counter() - self.start:.0f} s{extra}", file=sys.stderr,
-                  flush=True)  # fmt: skip
-
-
 def run(
     quick: bool = False,
     seeds: Optional[Sequence[int]] = None,
@@ -773,8 +759,9 @@ def _run(quick: bool, seeds: Tuple[int, ...], cfg: Matching2DConfig, progress: b
                           "joint_head": models["joint"][1], "remedy_host": models["remedy"][0],
                           "remedy_head": models["remedy"][1]}, path,
                          metadata={"config": cfg.to_dict(), "seed": seed})  # fmt: skip
-        bar = _Progress(len(items) * len(ROWS), f"image2d seed {seed}: evaluate", progress)
+        bar = Progress(len(items) * len(ROWS), f"image2d seed {seed}: evaluate", progress)
         res = evaluate_rows(models, items, stereo, cfg, seed, bar.update)
+        bar.close()
         for r in ROWS:
             per_seed[r].append(_aggregate(res[r][0]))
             per_pair[r].append(res[r][0])
@@ -877,18 +864,6 @@ def format_table(result: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return str(value)
-    if isinstance(value, (np.floating, np.integer)):
-        return _jsonable(value.item())
-    return value
-
-
 def write_outputs(result: Mapping[str, Any], out: Path, *, figure: bool = True,
                   verbose: bool = True) -> Dict[str, Path]:  # fmt: skip
     """Write ``matching2d[_quick].json`` and, with matplotlib, a bar chart PNG."""
@@ -896,7 +871,7 @@ def write_outputs(result: Mapping[str, Any], out: Path, *, figure: bool = True,
     out.mkdir(parents=True, exist_ok=True)
     stem = "matching2d" + ("_quick" if result["quick"] else "")
     paths = {"json": out / f"{stem}.json"}
-    paths["json"].write_text(json.dumps(_jsonable(result), indent=1))
+    paths["json"].write_text(json.dumps(jsonable(result), indent=1))
     if figure:
         try:
             from matplotlib.backends.backend_agg import FigureCanvasAgg

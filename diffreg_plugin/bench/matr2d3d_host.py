@@ -74,6 +74,7 @@ from diffreg_plugin.adapters.matr2d3d import (
     superpixel_grids,
 )
 from diffreg_plugin.attention import InterleavedTransformer
+from diffreg_plugin.bench.eloftr_host import TinyCNN
 from diffreg_plugin.bench.lepard_host import PointEncoder as _KnnPointEncoder
 from diffreg_plugin.bench.lepard_host import farthest_point_sampling
 from diffreg_plugin.config import Config
@@ -400,31 +401,6 @@ class Matr2D3DHostConfig(Config):
             )
 
 
-def _conv_bn_relu(c_in: int, c_out: int, stride: int) -> nn.Sequential:
-    return nn.Sequential(
-        nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU()
-    )
-
-
-class _TinyCNN(nn.Module):
-    """Two 3x3 conv-BN-ReLU per stage at strides 2, 4, 8: (1, 1, H, W) -> [s2, s4, s8] maps."""
-
-    def __init__(self, widths: Sequence[int] = (32, 64, 128)) -> None:
-        super().__init__()
-        c = [1, *widths]
-        self.stages = nn.ModuleList(
-            nn.Sequential(_conv_bn_relu(c[i], c[i + 1], 2), _conv_bn_relu(c[i + 1], c[i + 1], 1))
-            for i in range(3)
-        )
-
-    def forward(self, x: Tensor) -> list[Tensor]:
-        out = []
-        for stage in self.stages:
-            x = stage(x)
-            out.append(x)
-        return out
-
-
 def _timm_body(name: str) -> tuple[nn.Module, tuple[int, int]]:
     """A timm ``features_only`` CNN (``pretrained=False``) giving its stride-2 and -8 maps."""
     import timm  # a core dependency; imported here to keep the module import light
@@ -459,7 +435,7 @@ class ImageEncoder(nn.Module):
     def __init__(self, name: str = "tiny", d_model: int = 96, fine_dim: int = 32) -> None:
         super().__init__()
         if name == "tiny":
-            self.body: nn.Module = _TinyCNN()
+            self.body: nn.Module = TinyCNN()  # the ELoFTR-style host's, (1, 1, H, W) in
             c2, c8 = 32, 128
             self._picks = (0, 2)
         else:

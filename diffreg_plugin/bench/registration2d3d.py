@@ -80,6 +80,7 @@ from ..pnp import weighted_pnp
 from ..wrap import unwrap, wrap
 from . import data2d
 from .matr2d3d_host import Matr2D3DHost, Matr2D3DHostLoss, make_matr2d3d_batch
+from .reporting import Progress, jsonable
 from .training import warmup_cosine
 
 __all__ = [
@@ -676,25 +677,6 @@ def thresholds(cfg: Registration2D3DConfig) -> Dict[str, Any]:
 
 
 # ----- the runner ---------------------------------------------------------------------------------
-class _Progress:
-    """A line every ~10 % on stderr (tqdm-free); silent when disabled."""
-
-    def __init__(self, total: int, label: str, enabled: bool) -> None:
-        self.total, self.label, self.enabled, self.done = total, label, enabled, 0
-        self.start = time.perf_counter()
-
-    def update(self, postfix: Optional[str] = None) -> None:
-        self.done += 1
-        if self.enabled and (self.done == self.total or self.done % max(1, self.total // 10) == 0):
-            extra = f" ({postfix})" if postfix else ""
-            print(
-                f"{self.label}: {self.done}/{self.total}, "
-                f"{time.perf_counter() - self.start:.0f} s{extra}",
-                file=sys.stderr,
-                flush=True,
-            )
-
-
 def make_config(quick: bool = False, **overrides: Any) -> Registration2D3DConfig:
     """The full-mode config, or the quick one, with ``overrides`` (strict keys)."""
     cfg = Registration2D3DConfig()
@@ -767,8 +749,9 @@ def _run(quick: bool, seeds: Tuple[int, ...], cfg: Registration2D3DConfig, progr
             if embedding is not None:
                 head = build_head(cfg, seed, embedding)
                 wrap(host, "matr2d3d", head, loss_module=loss_fn, seed=seed)
-            bar = _Progress(cfg.iterations, f"2d3d seed {seed}: train {variant}", progress)
+            bar = Progress(cfg.iterations, f"2d3d seed {seed}: train {variant}", progress)
             info = train(host, loss_fn, train_batches, cfg, lambda v, b=bar: b.update(f"{v:.3f}"))
+            bar.close()
             if head is not None:
                 head = unwrap(host).eval()
             tenth = max(1, cfg.iterations // 10)
@@ -779,7 +762,7 @@ def _run(quick: bool, seeds: Tuple[int, ...], cfg: Registration2D3DConfig, progr
                                "diffusion_losses": info["diffusion_losses"]}  # fmt: skip
             models[variant] = (host.eval(), head)
         training.append(record)
-        bar = _Progress(len(pairs) * len(ROWS), f"2d3d seed {seed}: evaluate", progress)
+        bar = Progress(len(pairs) * len(ROWS), f"2d3d seed {seed}: evaluate", progress)
         res: Dict[str, List[Dict[str, Any]]] = {}
         res["host"] = _evaluate_host(models["host_alone"][0], pairs, test_batches, cfg, seed,
                                      bar.update)  # fmt: skip
@@ -794,6 +777,7 @@ def _run(quick: bool, seeds: Tuple[int, ...], cfg: Registration2D3DConfig, progr
             finally:
                 unwrap(h)
         res["baseline"] = _evaluate_sift(pairs, cfg, seed, bar.update)
+        bar.close()
         for r in ROWS:
             per_seed[r].append(_aggregate(res[r], cfg))
             per_pair[r].append(res[r])
@@ -892,25 +876,13 @@ def format_table(result: Dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None if math.isnan(value) else ("inf" if value > 0 else "-inf")
-    if isinstance(value, (np.floating, np.integer)):
-        return _jsonable(value.item())
-    return value
-
-
 def write_outputs(result: Dict[str, Any], out: Path, *, figure: bool = True,
                   verbose: bool = True) -> Dict[str, Path]:  # fmt: skip
     """Write ``registration2d3d[_quick].json`` and, with matplotlib, a bar chart PNG."""
     out.mkdir(parents=True, exist_ok=True)
     stem = "registration2d3d" + ("_quick" if result["quick"] else "")
     paths = {"json": out / f"{stem}.json"}
-    paths["json"].write_text(json.dumps(_jsonable(result), indent=1))
+    paths["json"].write_text(json.dumps(jsonable(result), indent=1))
     if figure:
         try:
             import matplotlib

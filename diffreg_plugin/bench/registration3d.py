@@ -61,7 +61,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import statistics
 import sys
 import time
@@ -79,6 +78,7 @@ from ..geometry import extract_matches, weighted_procrustes
 from ..wrap import unwrap, wrap
 from . import data3d
 from .lepard_host import LepardHost, LepardHostLoss, make_lepard_batch
+from .reporting import Progress, jsonable
 from .training import warmup_cosine
 
 __all__ = [
@@ -716,7 +716,7 @@ def train_models(
         if variant == "joint":
             head = build_head(task, cfg, seed)
             wrap(host, "lepard", head, loss_module=loss_fn, seed=seed)
-        bar = _Progress(cfg.iterations, f"{task} seed {seed}: train {variant}", progress)
+        bar = Progress(cfg.iterations, f"{task} seed {seed}: train {variant}", progress)
         try:
             info = train(host, loss_fn, train_batches, cfg, seed,
                          progress=lambda i, v, bar=bar: bar.update(f"loss {v:.3f}"))  # fmt: skip
@@ -800,41 +800,6 @@ def evaluate_rows(
     if "baseline" in rows:
         results["baseline"] = _evaluate_baseline(task, pairs, batches, cfg, seed, tick)
     return results
-
-
-# ----- progress ---------------------------------------------------------------------------------
-class _Progress:
-    """tqdm when installed, else a line every ~10 %; silent when disabled."""
-
-    def __init__(self, total: int, label: str, enabled: bool) -> None:
-        self.total, self.label, self.enabled, self.done = total, label, enabled, 0
-        self.bar = None
-        self.start = time.perf_counter()
-        if enabled:
-            try:
-                from tqdm.auto import tqdm
-            except ImportError:
-                print(f"{label}: 0/{total}", file=sys.stderr, flush=True)
-            else:
-                self.bar = tqdm(total=total, desc=label, leave=False, dynamic_ncols=True)
-
-    def update(self, postfix: Optional[str] = None) -> None:
-        self.done += 1
-        if not self.enabled:
-            return
-        if self.bar is not None:
-            if postfix:
-                self.bar.set_postfix_str(postfix, refresh=False)
-            self.bar.update(1)
-        elif self.done == self.total or self.done % max(1, self.total // 10) == 0:
-            elapsed = time.perf_counter() - self.start
-            extra = f" ({postfix})" if postfix else ""
-            print(f"{self.label}: {self.done}/{self.total}, {elapsed:.0f} s{extra}",
-                  file=sys.stderr, flush=True)  # fmt: skip
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
 
 
 # ----- the runner -------------------------------------------------------------------------------
@@ -944,7 +909,7 @@ def _run(
             save_trained(task, cfg, seed, models, record, Path(save_models),
                          time.perf_counter() - wall)  # fmt: skip
         n_rows = len(ROWS) - (seed != seeds[0])
-        bar = _Progress(n_test * n_rows, f"{task} seed {seed}: evaluate", progress)
+        bar = Progress(n_test * n_rows, f"{task} seed {seed}: evaluate", progress)
         for name, pairs in test_sets.items():
             rows = ROWS if seed == seeds[0] else tuple(r for r in ROWS if r != "baseline")
             results = evaluate_rows(
@@ -1090,7 +1055,7 @@ def write_outputs(
     out.mkdir(parents=True, exist_ok=True)
     stem = f"registration3d_{result['task']}" + ("_quick" if result["quick"] else "")
     paths = {"json": out / f"{stem}.json"}
-    paths["json"].write_text(json.dumps(_jsonable(result), indent=1))
+    paths["json"].write_text(json.dumps(jsonable(result), indent=1))
     if figure:
         try:
             from . import figures
@@ -1101,19 +1066,6 @@ def write_outputs(
     if verbose:
         print("wrote " + ", ".join(str(p) for p in paths.values()))
     return paths
-
-
-def _jsonable(value: Any) -> Any:
-    """Floats that JSON can hold (inf -> a string), tuples -> lists."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return str(value)
-    if isinstance(value, (np.floating, np.integer)):
-        return _jsonable(value.item())
-    return value
 
 
 def main(args: Any) -> int:
