@@ -364,40 +364,11 @@ def test_sample_trajectory_estimates_are_not_overwritten():
 # ----- the benchmark script ---------------------------------------------------------------------
 def test_bench_scale_quick_smoke(tmp_path, capsys):
     out = tmp_path / "scale.json"
-    args = cli.build_parser().parse_args(
-        [
-            "bench-scale",
-            "--quick",
-            "--repeats",
-            "1",
-            "--out",
-            str(out),
-            "--parts",
-            "overhead",
-            "stages",
-            "sinkhorn",
-            "accuracy",
-        ]
-    )
-    assert (
-        cli.main(
-            [
-                "bench-scale",
-                "--quick",
-                "--repeats",
-                "1",
-                "--out",
-                str(out),
-                "--parts",
-                "overhead",
-                "stages",
-                "sinkhorn",
-                "accuracy",
-            ]
-        )
-        == 0
-    )
+    argv = ["bench-scale", "--quick", "--repeats", "1", "--out", str(out),
+            "--parts", "overhead", "stages", "sinkhorn", "accuracy"]  # fmt: skip
+    args = cli.build_parser().parse_args(argv)
     assert args.quick and args.repeats == 1
+    assert cli.main(argv) == 0
     result = json.loads(out.read_text())
     assert result["cells"] == [64, 64]
     rows = result["overhead"]["rows"]

@@ -578,6 +578,16 @@ def _pair_metrics(pair: TestPair2D3D, pix_uv: Tensor, pts: Tensor, R: Tensor, t:
     }  # fmt: skip
 
 
+def _pose_and_metrics(pair: TestPair2D3D, uv: Tensor, pts: Tensor, cfg: Registration2D3DConfig,
+                      g: torch.Generator, start: float) -> Dict[str, Any]:  # fmt: skip
+    """PnP-RANSAC on the correspondences (uv (K, 2) pixels, pts (K, 3)), the pair's metrics,
+    and the seconds since ``start`` (matching + pose)."""
+    R, t, _ = pnp_ransac(pts, uv, pair["intrinsics"], iterations=cfg.ransac_iterations,
+                         tau_px=cfg.ransac_tau_px, generator=g)  # fmt: skip
+    seconds = time.perf_counter() - start
+    return {**_pair_metrics(pair, uv, pts, R, t, cfg), "seconds": seconds}
+
+
 def _evaluate_host(host: torch.nn.Module, pairs: Sequence[TestPair2D3D], batches: Sequence[dict],
                    cfg: Registration2D3DConfig, seed: int, tick: Callable[[], None],
                    ) -> List[Dict[str, Any]]:  # fmt: skip
@@ -590,13 +600,7 @@ def _evaluate_host(host: torch.nn.Module, pairs: Sequence[TestPair2D3D], batches
             out = host(dict(batch))
         hw = out["img_corr_pixels"].double()
         uv = torch.stack([hw[:, 1], hw[:, 0]], -1)
-        pts = out["pcd_corr_points"]
-        R, t, _ = pnp_ransac(pts, uv, pair["intrinsics"], iterations=cfg.ransac_iterations,
-                             tau_px=cfg.ransac_tau_px, generator=g)  # fmt: skip
-        seconds = time.perf_counter() - start
-        row = _pair_metrics(pair, uv, pts, R, t, cfg)
-        row["seconds"] = seconds
-        rows.append(row)
+        rows.append(_pose_and_metrics(pair, uv, out["pcd_corr_points"], cfg, g, start))
         tick()
     return rows
 
@@ -618,13 +622,7 @@ def _evaluate_sift(pairs: Sequence[TestPair2D3D], cfg: Registration2D3DConfig, s
         y = k1[:, 1].round().long().clamp(0, h - 1)
         pts = lp[y, x]
         ok = torch.isfinite(pts).all(1)
-        pts, uv = pts[ok], k0[ok].double()
-        R, t, _ = pnp_ransac(pts, uv, pair["intrinsics"], iterations=cfg.ransac_iterations,
-                             tau_px=cfg.ransac_tau_px, generator=g)  # fmt: skip
-        seconds = time.perf_counter() - start
-        row = _pair_metrics(pair, uv, pts, R, t, cfg)
-        row["seconds"] = seconds
-        rows.append(row)
+        rows.append(_pose_and_metrics(pair, k0[ok].double(), pts[ok], cfg, g, start))
         tick()
     return rows
 
