@@ -30,7 +30,7 @@ from torch import Tensor, nn
 if TYPE_CHECKING:
     from diffreg_plugin.api import MatchingCondition, SampleOutput
 
-__all__ = ["Adapter", "HostCheckError", "TapData", "bind_arguments"]
+__all__ = ["Adapter", "HostCheckError", "TapData", "bind_arguments", "host_condition"]
 
 
 class HostCheckError(ValueError):
@@ -51,6 +51,28 @@ class TapData(NamedTuple):
     cond: MatchingCondition
     target: Optional[Tensor] = None
     context: Any = None
+
+
+def host_condition(
+    host_names: Mapping[str, tuple[str, str]], *args: Any, **kwargs: Any
+) -> MatchingCondition:
+    """``MatchingCondition(*args, **kwargs)``, its errors told in the host's own names.
+
+    The condition validates its fields once (shapes, NaN / Inf: one read of the prior); an
+    adapter need not repeat those checks. ``host_names`` maps a field to ``(the host's name for
+    it, a hint)``, e.g. ``{"feats0": ("feat_c0", "check data['image0'] for NaN pixels")}``: a
+    ``ValueError`` about that field is raised again as ``"feat_c0: <message> (<hint>)"``.
+    """
+    from diffreg_plugin.api import MatchingCondition
+
+    try:
+        return MatchingCondition(*args, **kwargs)
+    except ValueError as err:
+        field, sep, message = str(err).partition(": ")
+        if not sep or field not in host_names:
+            raise
+        name, hint = host_names[field]
+        raise ValueError(f"{name}: {message} ({hint})") from err
 
 
 def bind_arguments(module: nn.Module, args: tuple, kwargs: dict) -> dict[str, Any]:

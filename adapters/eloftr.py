@@ -77,12 +77,11 @@ from typing import Any, NamedTuple, Optional, Sequence
 import torch
 from torch import Tensor, nn
 
-from diffreg_plugin._checks import check_finite, is_tracing
 from diffreg_plugin.api import MatchingCondition
 from diffreg_plugin.projections import dual_softmax
 from diffreg_plugin.registry import ADAPTERS
 
-from .base import Adapter, HostCheckError, TapData, bind_arguments
+from .base import Adapter, HostCheckError, TapData, bind_arguments, host_condition
 
 __all__ = [
     "COARSE_MATCHING_PARAMS",
@@ -256,6 +255,15 @@ class _CoarseMatchingAdapter(Adapter):
             )
 
     # ----- reading the call --------------------------------------------------------------------
+    #: The condition's fields in ELoFTR's names, with what a NaN there points to.
+    HOST_NAMES = {
+        "feats0": ("feat_c0", "the host's coarse features: check data['image0'] for NaN / Inf "
+                   "pixels, or a diverged host"),
+        "feats1": ("feat_c1", "the host's coarse features: check data['image1'] for NaN / Inf "
+                   "pixels, or a diverged host"),
+        "prior": ("data['conf_matrix']", "the host's coarse matrix, at valid entries"),
+    }  # fmt: skip
+
     def _coarse_condition(
         self, module: nn.Module, args: tuple, kwargs: dict
     ) -> tuple[MatchingCondition, Optional[Tensor], CoarseContext]:
@@ -276,13 +284,6 @@ class _CoarseMatchingAdapter(Adapter):
                 f"feat_c1: expected (B, L1, C) with B={feat_c0.shape[0]} and C="
                 f"{feat_c0.shape[2]} (those of feat_c0), got {tuple(feat_c1.shape)}"
             )
-        for side, feat in ((0, feat_c0), (1, feat_c1)):
-            if feat.is_floating_point() and not is_tracing() and feat.numel():
-                if not bool(torch.isfinite(feat).all()):
-                    raise ValueError(
-                        f"feat_c{side}: the host's coarse features contain NaN or Inf (check "
-                        f"data['image{side}'] for NaN / Inf pixels, or a diverged host)"
-                    )
         B, L0, L1 = feat_c0.shape[0], feat_c0.shape[1], feat_c1.shape[1]
         hw0_c = _grid_size(data, "hw0_c", L0)
         hw1_c = _grid_size(data, "hw1_c", L1)
@@ -300,8 +301,6 @@ class _CoarseMatchingAdapter(Adapter):
                 f"data['conf_matrix']: expected shape (B, L0, L1) = {(B, L0, L1)}, got {shape}"
             )
         prior, logits = normalise_prior(conf, mask0, mask1, self.prior)
-        # one read of the (B, L0, L1) matrix (a sum), not an elementwise isfinite
-        check_finite("data['conf_matrix'] (the host's coarse matrix, at valid entries)", prior)
         stride = self._stride(data, hw0_c)
         pos_dtype = dtype if dtype.is_floating_point else torch.float32
         pos0, pix0 = coarse_grid_positions(
@@ -316,9 +315,10 @@ class _CoarseMatchingAdapter(Adapter):
             "hw0_c": hw0_c, "hw1_c": hw1_c, "stride": stride,
             "pixel_scale0": pix0, "pixel_scale1": pix1,
         }  # fmt: skip
-        cond = MatchingCondition(
-            feat_c0, feat_c1, mask0, mask1, pos0=pos0, pos1=pos1, prior=prior, extras=extras
-        )
+        cond = host_condition(
+            self.HOST_NAMES, feat_c0, feat_c1, mask0, mask1, pos0=pos0, pos1=pos1, prior=prior,
+            extras=extras,
+        )  # fmt: skip
         target = self._target(data.get(self.gt_key), B, L0, L1)
         return cond, target, CoarseContext(data, logits)
 

@@ -83,10 +83,9 @@ from typing import Any, Callable, Optional
 import torch
 from torch import Tensor, nn
 
-from diffreg_plugin.api import MatchingCondition
 from diffreg_plugin.registry import ADAPTERS
 
-from .base import HostCheckError, TapData, bind_arguments
+from .base import HostCheckError, TapData, bind_arguments, host_condition
 from .eloftr import (
     COARSE_MATCHING_PARAMS,
     _coarse_mask,
@@ -310,9 +309,10 @@ class KorniaLoFTRAdapter(_CoarseMatchingAdapter):
             "hw0_c": hws[0], "hw1_c": hws[1], "stride": stride,
             "pixel_scale0": scales[0], "pixel_scale1": scales[1],
         }  # fmt: skip
-        return MatchingCondition(
-            feat0, feat1, masks[0], masks[1], pos0=positions[0], pos1=positions[1], extras=extras
-        )
+        return host_condition(
+            self.HOST_NAMES, feat0, feat1, masks[0], masks[1], pos0=positions[0],
+            pos1=positions[1], extras=extras,
+        )  # fmt: skip
 
     # ----- evaluation --------------------------------------------------------------------------
     def write_back(self, sample, tap, module, args, kwargs, output, mode) -> None:

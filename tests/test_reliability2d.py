@@ -237,7 +237,7 @@ def tap(standin, *, f0=None, f1=None, data=None, conf=None, **masks):
         ({"f1": torch.randn(1, 16, C + 1)}, rf"feat_c1: .*C={C}"),
         ({"f0": torch.randn(1, C, 4, 4)}, r"feat_c0: expected coarse features \(B, L, C\)"),
         ({"f0": torch.full((1, 16, C), float("nan"))}, r"feat_c0: .*NaN.*data\['image0'\]"),
-        ({"conf": torch.full((1, 16, 16), float("nan"))}, r"data\['conf_matrix'\] .*NaN"),
+        ({"conf": torch.full((1, 16, 16), float("nan"))}, r"data\['conf_matrix'\]: .*NaN"),
         ({"data": {"conf_matrix_gt": torch.zeros(1, 16, 15)}}, r"data\['conf_matrix_gt'\]"),
         ({"data": {"scale0": torch.ones(1, 3)}}, r"data\['scale0'/'scale1'\]"),
     ],
@@ -442,3 +442,16 @@ def test_image2d_float64_features_with_a_float32_head(head):
         sample(head, cond)
     m = sample(copy.deepcopy(head).double(), cond)  # the remedy the message names
     assert m.dtype == torch.float64 and bool(torch.isfinite(m).all())
+
+
+def test_host_condition_renames_only_the_mapped_fields():
+    from diffreg_plugin.adapters.base import host_condition
+
+    names = {"feats0": ("feat_c0", "a hint")}
+    nan = torch.full((1, 4, 8), float("nan"))
+    with pytest.raises(ValueError, match=r"^feat_c0: contains NaN or Inf values \(a hint\)$"):
+        host_condition(names, nan, torch.zeros(1, 4, 8))
+    with pytest.raises(ValueError, match=r"^feats1: contains NaN"):  # not mapped: unchanged
+        host_condition(names, torch.zeros(1, 4, 8), nan)
+    cond = host_condition(names, torch.zeros(1, 4, 8), torch.zeros(1, 5, 8))
+    assert cond.shape == (1, 4, 5)
