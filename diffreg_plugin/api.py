@@ -15,6 +15,7 @@ Tensor conventions (used by every module of the library):
 from __future__ import annotations
 
 import abc
+import contextvars
 import dataclasses
 from typing import Any, ClassVar, Mapping, NamedTuple, Optional
 
@@ -25,6 +26,9 @@ from ._checks import check_finite, check_mask, check_same_device, check_tensor, 
 from .config import Config
 from .diffusion import DDIMSampler, NoiseSchedule, q_sample, sample_noise
 from .registry import DENOISERS, LOSSES, PROJECTIONS
+
+# True while sample() runs its own loop (its x_t needs no finiteness read per step).
+_SAMPLING: contextvars.ContextVar[bool] = contextvars.ContextVar("diffreg_sampling", default=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -286,6 +290,19 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         """
         return cond
 
+    def check_step_inputs(self, x_t: Tensor, t: Tensor, cond: MatchingCondition) -> None:
+        """The checks of one step's inputs (``forward`` and compiled steps run them).
+
+        Inside :meth:`sample` the finiteness of ``x_t`` is not read again: the sampler built
+        it from checked noise / ``init`` and projected (checked) estimates.
+        """
+        B, M, N = cond.shape
+        check_tensor("x_t", x_t, (B, M, N), floating=True)
+        if not _SAMPLING.get():
+            check_finite("x_t", x_t)  # one read instead of an elementwise isfinite
+        self._check_timesteps(t, B, x_t.device)
+        self.check_condition(cond)
+
     # ----- one step, the loss, sampling --------------------------------------------------------
     def forward(self, x_t: Tensor, t: Tensor, cond: MatchingCondition) -> DenoiseOutput:
         """One denoise step: predict the clean matrix E0 from ``x_t`` (B, M, N) at ``t`` (B,).
@@ -293,10 +310,7 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         M = 0 or N = 0 gives empty outputs.
         """
         B, M, N = cond.shape
-        check_tensor("x_t", x_t, (B, M, N), floating=True)
-        check_finite("x_t", x_t)  # one read instead of an elementwise isfinite
-        self._check_timesteps(t, B, x_t.device)
-        self.check_condition(cond)
+        self.check_step_inputs(x_t, t, cond)
         if M == 0 or N == 0:
             empty = x_t.new_zeros(B, M, N, dtype=torch.promote_types(x_t.dtype, torch.float32))
             return DenoiseOutput(empty, empty)
@@ -430,17 +444,23 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         estimate = None
         last = len(timesteps) - 1
         clean_end = int(sampler.prev_timesteps[last]) < 0
-        for index in range(len(timesteps)):
-            t = timesteps[index : index + 1].to(device).expand(B)
-            estimate = None
-            estimate = self(x, t, cond).matrix
-            if trajectory is not None:
-                trajectory.append(estimate)
-            if index == last and clean_end:
-                break  # that step's sample is the estimate itself; no noise is drawn either
-            x = sampler.step(
-                estimate, index, x, eta=eta, generator=generator, in_place=True
-            ).prev_sample
+        token = _SAMPLING.set(True)  # x is ours: one finiteness read at the end, not per step
+        try:
+            for index in range(len(timesteps)):
+                t = timesteps[index : index + 1].to(device).expand(B)
+                estimate = None
+                estimate = self(x, t, cond).matrix
+                if trajectory is not None:
+                    trajectory.append(estimate)
+                if index == last and clean_end:
+                    break  # that step's sample is the estimate itself; no noise is drawn either
+                x = sampler.step(
+                    estimate, index, x, eta=eta, generator=generator, in_place=True
+                ).prev_sample
+        finally:
+            _SAMPLING.reset(token)
+        # A NaN from any step propagates into the last estimate: this read catches all of them.
+        check_finite(f"sample: the estimate of the {self.config.projection!r} projection", estimate)
         return SampleOutput(estimate, timesteps, trajectory)
 
     def _check_timesteps(self, t: Tensor, batch: int, device: torch.device) -> None:

@@ -33,7 +33,6 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ._checks import check_tensor
 from .api import DenoiseOutput, MatchingCondition, MatchingMatrixDenoiser
 
 __all__ = ["DEFAULT_BUCKETS", "compile_denoiser", "decompile_denoiser", "is_compiled"]
@@ -85,10 +84,7 @@ class _BucketedStep:
     def __call__(self, x_t: Tensor, t: Tensor, cond: MatchingCondition) -> DenoiseOutput:
         head = self.head
         B, M, N = cond.shape
-        # the plain forward's checks, eagerly: the same errors as without compile
-        check_tensor("x_t", x_t, (B, M, N), floating=True, finite=True)
-        head._check_timesteps(t, B, x_t.device)
-        head.check_condition(cond)
+        head.check_step_inputs(x_t, t, cond)  # eagerly: the same errors as without compile
         Mb, Nb = self.bucket(M), self.bucket(N)
         if M == 0 or N == 0 or Mb is None or Nb is None:
             return self._eager(x_t, t, cond)

@@ -185,6 +185,32 @@ def test_sample_shapes_trajectory_and_determinism():
     assert not out.matrix.requires_grad
 
 
+def test_sample_reads_x_once_and_still_never_returns_nan(monkeypatch):
+    from diffreg_plugin import api
+
+    head = small_head().eval()
+    cond = make_cond()
+    reads = []
+    real = api.check_finite
+    monkeypatch.setattr(api, "check_finite", lambda name, x: (reads.append(name), real(name, x)))
+    head.sample(cond, num_steps=3)
+    assert not any(name == "x_t" for name in reads) and reads[-1].startswith("sample:")
+    with pytest.raises(ValueError, match="x_t: contains NaN"):  # a direct step still checks
+        head(torch.full((2, 5, 7), float("nan")), torch.tensor([1, 2]), cond)
+    # a projection that breaks at the last step (earlier NaN would reach the next step's
+    # logits check): the final read names it
+    calls = []
+
+    def project(logits, c):
+        calls.append(1)
+        out = head.__class__.project(head, logits, c)
+        return out * float("nan") if len(calls) == 3 else out
+
+    monkeypatch.setattr(head, "project", project)
+    with pytest.raises(ValueError, match=r"sample: the estimate of the 'sinkhorn' projection"):
+        head.sample(cond, num_steps=3)
+
+
 def test_sample_warm_start_begins_at_start_t():
     head = small_head().eval()
     cond = make_cond()
