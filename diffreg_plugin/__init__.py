@@ -22,6 +22,7 @@ from .geometry import (
     ProcrustesResult,
     apply_transform,
     extract_matches,
+    mutual_max_mask,
     weighted_procrustes,
 )
 from .losses import focal_loss, nll_loss
@@ -32,6 +33,7 @@ from .registry import (
     EMBEDDINGS,
     LOSSES,
     PROJECTIONS,
+    SCORERS,
     PluginError,
     Registry,
     list_plugins,
@@ -63,6 +65,7 @@ __all__ = [
     "NoiseSchedule",
     "PROJECTIONS",
     "PluginError",
+    "SCORERS",
     "ProcrustesResult",
     "Registry",
     "SampleOutput",
@@ -78,6 +81,7 @@ __all__ = [
     "is_wrapped",
     "list_plugins",
     "metrics",
+    "mutual_max_mask",
     "nll_loss",
     "pop_diffusion_loss",
     "q_sample",

@@ -24,8 +24,9 @@ from torch import Tensor, nn
 
 from ._checks import check_finite, check_mask, check_same_device, check_tensor, is_tracing
 from .config import Config
-from .diffusion import DDIMSampler, NoiseSchedule, q_sample, sample_noise
-from .registry import DENOISERS, LOSSES, PROJECTIONS
+from .diffusion import RENOISE, X0_UPDATES, DDIMSampler, NoiseSchedule, q_sample, sample_noise
+from .geometry import mutual_max_mask
+from .registry import DENOISERS, LOSSES, PROJECTIONS, SCORERS
 
 # True while sample() runs its own loop (its x_t needs no finiteness read per step).
 _SAMPLING: contextvars.ContextVar[bool] = contextvars.ContextVar("diffreg_sampling", default=False)
@@ -80,6 +81,23 @@ class MatchingCondition:
         if self.prior is not None:
             check_tensor("prior", self.prior, (B, M, N), floating=True)
             check_finite("prior", self.prior)  # (B, M, N): one read, not an elementwise test
+
+    def repeat_items(self, k: int) -> MatchingCondition:
+        """The condition with every item repeated ``k`` times in a row: item b becomes items
+        ``b k .. b k + k - 1`` (batch B k). Tensor extras whose leading dimension is B are
+        repeated the same way; other extras are shared as they are."""
+        B = self.batch_size
+
+        def rep(x: Any) -> Any:
+            if isinstance(x, Tensor) and x.dim() >= 1 and x.shape[0] == B:
+                return x.repeat_interleave(k, dim=0)
+            return x
+
+        return dataclasses.replace(
+            self, **{f: rep(getattr(self, f)) for f in
+                     ("feats0", "feats1", "mask0", "mask1", "pos0", "pos1", "prior")},
+            extras={key: rep(value) for key, value in self.extras.items()},
+        )  # fmt: skip
 
     @property
     def batch_size(self) -> int:
@@ -138,11 +156,17 @@ class SampleOutput(NamedTuple):
     matrix: the final projected matching matrix, (B, M, N).
     timesteps: the visited timesteps, (S,) int64, descending.
     trajectory: the E0 estimate after every step, a list of S tensors (B, M, N), or None.
+    agreement: with ``num_samples=K > 1``: per entry, the share of the K chains whose hard
+        matches (mutual maxima above the head's ``x0_threshold``) contain it, (B, M, N) in
+        [0, 1]: a match-level confidence for ``extract_matches(..., confidence=)``; else None.
+    scores: with ``num_samples=K > 1``: each chain's hypothesis score, (B, K); else None.
     """
 
     matrix: Tensor
     timesteps: Tensor
     trajectory: Optional[list] = None
+    agreement: Optional[Tensor] = None
+    scores: Optional[Tensor] = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,6 +184,19 @@ class DenoiserConfig(Config):
     loss: "focal" or "nll"; focal_alpha, focal_gamma: the focal loss's constants.
     spacing: default timestep spacing of ``sample`` ("trailing", "linspace", "diffreg").
     warm_start_t: default start timestep when ``sample`` gets an ``init`` matrix.
+    x0_update: what a sampling step re-noises: "soft" (the projected estimate itself, as
+        DDIM) or "hard" (its hard matches, 0/1 mutual maxima above ``x0_threshold``: the form
+        of every training input, so later steps see what training showed them). A warm
+        start's ``init`` is hardened the same way.
+    x0_threshold: the hard-match threshold of "hard" updates and of the multi-sample agreement.
+    renoise: how the next sample is formed from the (soft or hard) estimate: "ddim" (DDIM /
+        DDPM with the implied noise) or "fresh" (``q_sample`` of the estimate at the next
+        timestep with fresh noise of the configured model, as in training).
+    self_condition: share of training items whose noisy input is built from the head's own
+        hard estimate (a first pass without gradient at a noisier timestep) instead of the
+        ground truth; the target stays the ground truth. 0 = off.
+    scorer / scorer_options: the registered hypothesis scorer (``SCORERS``) that picks the
+        best of ``num_samples`` chains in ``sample``.
     """
 
     d_model: int = 64
@@ -183,6 +220,12 @@ class DenoiserConfig(Config):
     focal_gamma: float = 2.0
     spacing: str = "trailing"
     warm_start_t: int = 300
+    x0_update: str = "hard"
+    x0_threshold: float = 0.1
+    renoise: str = "fresh"
+    self_condition: float = 0.0
+    scorer: str = "confidence"
+    scorer_options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.d_model % self.n_heads:
@@ -191,6 +234,10 @@ class DenoiserConfig(Config):
             raise ValueError("n_layers must be >= 0 and sinkhorn_iters >= 1")
         if not 0 <= self.warm_start_t < self.num_timesteps:
             raise ValueError(f"warm_start_t must lie in [0, {self.num_timesteps})")
+        _check_choice("x0_update", self.x0_update, X0_UPDATES)
+        _check_choice("renoise", self.renoise, RENOISE)
+        _check_unit("x0_threshold", self.x0_threshold, closed=False)
+        _check_unit("self_condition", self.self_condition, closed=True)
 
 
 class MatchingMatrixDenoiser(nn.Module, abc.ABC):
@@ -216,6 +263,7 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         self._projection = PROJECTIONS.get(cfg.projection)
         self._loss_fn = LOSSES.get(cfg.loss)
         sample_noise((1,), cfg.noise)  # fail at construction on an unknown noise model
+        self._scorer = SCORERS.get(cfg.scorer)
         self.dustbin = nn.Parameter(torch.tensor(float(cfg.dustbin_init))) if cfg.dustbin else None
 
     # ----- the four stages ---------------------------------------------------------------------
@@ -358,14 +406,42 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
             )
             return LossOutput(zero, x0, t)
         x_t = q_sample(
-            x0, t, self.config.noise, schedule=self.schedule, generator=generator,
-            rigid_eta=self.config.rigid_eta,
+            self._self_conditioned(x0, t, cond, generator), t, self.config.noise,
+            schedule=self.schedule, generator=generator, rigid_eta=self.config.rigid_eta,
         ).x_t  # fmt: skip
         out = self(x_t, t, cond)
         loss = self._loss_fn(out.matrix, x0, cond.mask0, cond.mask1, **self._loss_kwargs())
         if self.dustbin is not None and self.config.projection != "sinkhorn":
             loss = loss + 0.0 * self.dustbin  # keep every parameter in the graph
         return LossOutput(loss, out.matrix, t)
+
+    def _self_conditioned(
+        self, x0: Tensor, t: Tensor, cond: MatchingCondition, generator: Optional[torch.Generator]
+    ) -> Tensor:
+        """The clean matrix to noise for the supervised pass (see ``config.self_condition``).
+
+        For a ``self_condition`` share of the items, the ground truth is replaced by the hard
+        matches of the head's own estimate from a first pass, without gradient, at a timestep
+        drawn uniformly from [t, T): the input a sampling step at t gets from the step before.
+        """
+        share = self.config.self_condition
+        if share <= 0:
+            return x0
+        B, T = x0.shape[0], self.config.num_timesteps
+        where = generator.device if generator is not None else x0.device
+        pick = torch.rand(B, generator=generator, device=where).to(x0.device) < share
+        u = torch.rand(B, generator=generator, device=where, dtype=torch.float64).to(x0.device)
+        t_hi = (t + (u * (T - t)).long()).clamp(max=T - 1)
+        if not bool(pick.any()):
+            return x0
+        with torch.no_grad():
+            x_hi = q_sample(
+                x0, t_hi, self.config.noise, schedule=self.schedule, generator=generator,
+                rigid_eta=self.config.rigid_eta,
+            ).x_t  # fmt: skip
+            own = self(x_hi, t_hi, cond).matrix
+            hard = mutual_max_mask(own, cond.mask0, cond.mask1, self.config.x0_threshold)
+        return torch.where(pick[:, None, None], hard.to(x0.dtype), x0)
 
     def _loss_kwargs(self) -> dict:
         if self.config.loss == "focal":
@@ -384,59 +460,129 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         generator: Optional[torch.Generator] = None,
         return_trajectory: bool = False,
         spacing: Optional[str] = None,
+        x0_update: Optional[str] = None,
+        renoise: Optional[str] = None,
+        num_samples: int = 1,
+        scorer: Optional[Any] = None,
     ) -> SampleOutput:
         """Reverse diffusion from noise (or from ``init`` noised to ``start_t``) to a matrix.
+
+        Each step predicts E0 from the current sample; the next sample is formed from that
+        estimate (``x0_update``: the soft estimate or its hard matches; ``renoise``: a DDIM
+        update or a fresh ``q_sample``). The result is the last step's estimate.
 
         Args:
             cond: the condition.
             num_steps: number of denoise steps S >= 1.
-            eta: 0 = deterministic DDIM, 1 = ancestral DDPM.
+            eta: with ``renoise="ddim"``: 0 = deterministic DDIM, 1 = ancestral DDPM (z drawn
+                from the configured noise model). Must be 0 with ``renoise="fresh"``, which
+                draws all of the next sample's noise afresh.
             init: warm start matrix (B, M, N) in [0, 1], e.g. the host's own coarse matrix;
-                ``cond.prior`` is not used implicitly.
+                ``cond.prior`` is not used implicitly. Hardened first with ``x0_update="hard"``.
             start_t: the timestep the warm start is noised to (default ``config.warm_start_t``);
                 without ``init`` it sets where pure-noise sampling starts (default T - 1).
-            generator: random generator for the initial noise and, with eta > 0, the steps.
+            generator: random generator for the initial noise and the re-noising.
             return_trajectory: keep the E0 estimate of every step.
             spacing: timestep spacing, default ``config.spacing``. With "diffreg" (the official
                 code's timesteps) the result is still the last step's E0 estimate; the official
                 code instead re-projects the sample at t = 0.
+            x0_update: "soft" or "hard"; default ``config.x0_update``.
+            renoise: "ddim" or "fresh"; default ``config.renoise``.
+            num_samples: K >= 1 independent chains per item, run as one batch of B K items;
+                the chain with the highest ``scorer`` value is returned, with the per-entry
+                agreement of the K chains and their scores.
+            scorer: a registered scorer name or a callable ``(matrix, cond, *, threshold)
+                -> (B,)``; default ``config.scorer`` with ``config.scorer_options``.
 
         Returns:
-            SampleOutput(matrix (B, M, N), timesteps (S,), trajectory or None). Runs without
-            autograd. M = 0 or N = 0 gives an empty matrix.
+            SampleOutput(matrix (B, M, N), timesteps (S,), trajectory or None, agreement and
+            scores with K > 1). Runs without autograd. M = 0 or N = 0 gives an empty matrix.
         """
         B, M, N = cond.shape
         self.check_condition(cond)
+        cfg = self.config
+        x0_update = cfg.x0_update if x0_update is None else x0_update
+        renoise = cfg.renoise if renoise is None else renoise
+        _check_choice("x0_update", x0_update, X0_UPDATES)
+        _check_choice("renoise", renoise, RENOISE)
+        if renoise == "fresh" and eta != 0:
+            raise ValueError(f"eta: must be 0 with renoise='fresh' (got {eta}); use renoise='ddim'")
+        if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
+            raise ValueError(f"num_samples: expected an int >= 1, got {num_samples!r}")
+        score_fn = self._resolve_scorer(scorer)
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise TypeError(
+                f"generator: expected a torch.Generator, got {type(generator).__name__}"
+            )
         if init is not None:
             check_tensor("init", init, (B, M, N), floating=True)
             check_finite("init", init)
             if start_t is None:
-                start_t = self.config.warm_start_t
+                start_t = cfg.warm_start_t
         sampler = DDIMSampler(self.schedule)
         timesteps = sampler.set_timesteps(
-            num_steps, spacing=spacing or self.config.spacing, start_t=start_t
+            num_steps, spacing=spacing or cfg.spacing, start_t=start_t
         )
         if M == 0 or N == 0:
             empty = cond.feats0.new_zeros(B, M, N)
-            return SampleOutput(empty, timesteps, [] if return_trajectory else None)
+            extra = (empty.clone(), empty.new_zeros(B, num_samples)) if num_samples > 1 else ()
+            return SampleOutput(empty, timesteps, [] if return_trajectory else None, *extra)
+        K = num_samples
+        chains = self.repeat_condition(cond, K) if K > 1 else cond
+        if init is not None and K > 1:
+            init = init.repeat_interleave(K, dim=0)
+        matrix, trajectory = self._chain(
+            self.prepare(chains), sampler, init, eta, generator, return_trajectory,
+            x0_update == "hard", renoise == "fresh",
+        )  # fmt: skip
+        if K == 1:
+            return SampleOutput(matrix, timesteps, trajectory)
+        scores = score_fn(matrix, chains).reshape(B, K).to(matrix.dtype)
+        best = scores.argmax(dim=1) + torch.arange(B, device=matrix.device) * K
+        hard = mutual_max_mask(matrix, chains.mask0, chains.mask1, cfg.x0_threshold)
+        agreement = hard.to(matrix.dtype).reshape(B, K, M, N).mean(dim=1)
+        if trajectory is not None:
+            trajectory = [step[best] for step in trajectory]
+        return SampleOutput(matrix[best], timesteps, trajectory, agreement, scores)
+
+    def _chain(
+        self,
+        cond: MatchingCondition,
+        sampler: DDIMSampler,
+        init: Optional[Tensor],
+        eta: float,
+        generator: Optional[torch.Generator],
+        return_trajectory: bool,
+        hard: bool,
+        fresh: bool,
+    ) -> tuple[Tensor, Optional[list]]:
+        """One reverse chain per item of ``cond`` (prepared) over ``sampler.timesteps``."""
+        cfg = self.config
+        B, M, N = cond.shape
         device, dtype = cond.device, cond.dtype
-        cond = self.prepare(cond)
+        timesteps = sampler.timesteps
+        noise_kwargs = {"rigid_eta": cfg.rigid_eta}
+        all_valid = bool(cond.mask0.all()) and bool(cond.mask1.all())
+
+        def harden(x: Tensor) -> Tensor:
+            return mutual_max_mask(x, cond.mask0, cond.mask1, cfg.x0_threshold).to(dtype)
+
         if init is None:
             x = sample_noise(
-                (B, M, N), self.config.noise, generator=generator, device=device, dtype=dtype,
-                rigid_eta=self.config.rigid_eta,
+                (B, M, N), cfg.noise, generator=generator, device=device, dtype=dtype,
+                **noise_kwargs,
             )  # fmt: skip
         else:
             t0 = timesteps[:1].to(device).expand(B)
-            x0 = init.to(dtype)
-            if not (bool(cond.mask0.all()) and bool(cond.mask1.all())):
+            x0 = harden(init.to(dtype)) if hard else init.to(dtype)
+            if not all_valid:
                 x0 = x0.masked_fill(~cond.pair_mask, 0.0)
             # q_sample's x_t, built in the memory of its noise draw (bitwise the same)
             x = q_sample(
-                x0, t0, self.config.noise, schedule=self.schedule, generator=generator,
-                rigid_eta=self.config.rigid_eta, in_place=True,
+                x0, t0, cfg.noise, schedule=self.schedule, generator=generator, in_place=True,
+                **noise_kwargs,
             ).x_t  # fmt: skip
-        # Memory: x is ours (fresh noise or q_sample's output), so every step updates it in
+        # Memory: x is ours (fresh noise or q_sample's output), so a DDIM step updates it in
         # place (bitwise equal to the out-of-place step), and the previous estimate is dropped
         # before the next forward allocates its own: outside the forward's temporaries at most
         # x and one estimate are alive (plus the trajectory when asked for).
@@ -454,14 +600,63 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
                     trajectory.append(estimate)
                 if index == last and clean_end:
                     break  # that step's sample is the estimate itself; no noise is drawn either
-                x = sampler.step(
-                    estimate, index, x, eta=eta, generator=generator, in_place=True
-                ).prev_sample
+                x0 = harden(estimate) if hard else estimate
+                if fresh:
+                    t_prev = sampler.prev_timesteps[index : index + 1].to(device).expand(B)
+                    x = None
+                    x = q_sample(
+                        x0, t_prev.clamp(min=0), cfg.noise, schedule=self.schedule,
+                        generator=generator, in_place=True, **noise_kwargs,
+                    ).x_t  # fmt: skip
+                else:
+                    x = sampler.step(
+                        x0, index, x, eta=eta, generator=generator, in_place=True,
+                        noise_model=cfg.noise, **noise_kwargs,
+                    ).prev_sample  # fmt: skip
         finally:
             _SAMPLING.reset(token)
         # A NaN from any step propagates into the last estimate: this read catches all of them.
-        check_finite(f"sample: the estimate of the {self.config.projection!r} projection", estimate)
-        return SampleOutput(estimate, timesteps, trajectory)
+        check_finite(f"sample: the estimate of the {cfg.projection!r} projection", estimate)
+        return estimate, trajectory
+
+    def repeat_condition(self, cond: MatchingCondition, k: int) -> MatchingCondition:
+        """``cond`` with each item repeated ``k`` times (the chains of ``num_samples=k``).
+
+        The default is :meth:`MatchingCondition.repeat_items`; a head whose extras hold
+        per-item values that are not batch-first overrides it.
+        """
+        return cond.repeat_items(k)
+
+    def scorer_defaults(self) -> dict:
+        """Options for the configured scorer that the head knows (e.g. a radius in its units);
+        ``config.scorer_options`` overrides them. None here."""
+        return {}
+
+    def _resolve_scorer(self, scorer: Optional[Any]) -> Any:
+        if scorer is None:
+            fn, options = self._scorer, {**self.scorer_defaults(), **self.config.scorer_options}
+        elif isinstance(scorer, str):
+            fn, options = SCORERS.get(scorer), {}
+        elif callable(scorer):
+            fn, options = scorer, {}
+        else:
+            raise TypeError(
+                f"scorer: expected a registered scorer name or a callable, got "
+                f"{type(scorer).__name__}"
+            )
+        threshold = self.config.x0_threshold
+
+        def score(matrix: Tensor, cond: MatchingCondition) -> Tensor:
+            value = fn(matrix, cond, threshold=threshold, **options)
+            if not isinstance(value, Tensor) or value.shape != (matrix.shape[0],):
+                got = tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
+                raise ValueError(
+                    f"scorer: expected a ({matrix.shape[0]},) tensor (one score per chain), "
+                    f"got {got}"
+                )
+            return value
+
+        return score
 
     def _check_timesteps(self, t: Tensor, batch: int, device: torch.device) -> None:
         check_tensor("t", t, (batch,), dtype=torch.int64)
@@ -473,6 +668,19 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
             raise ValueError(
                 f"t: timesteps must lie in [0, {T}), got [{int(t.min())}, {int(t.max())}]"
             )
+
+
+def _check_choice(name: str, value: Any, choices: tuple) -> None:
+    if value not in choices:
+        raise ValueError(f"{name}: expected one of {choices}, got {value!r}")
+
+
+def _check_unit(name: str, value: Any, closed: bool) -> None:
+    """``value`` a real number in [0, 1] (closed) or [0, 1) (open)."""
+    ok = not isinstance(value, bool) and isinstance(value, (int, float))
+    if not ok or not (0.0 <= value <= 1.0 if closed else 0.0 <= value < 1.0):
+        interval = "[0, 1]" if closed else "[0, 1)"
+        raise ValueError(f"{name}: expected a number in {interval}, got {value!r}")
 
 
 def _autocast_on(device: torch.device) -> bool:

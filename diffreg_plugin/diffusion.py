@@ -25,6 +25,8 @@ from ._checks import check_tensor, is_tracing
 
 SCHEDULES = ("cosine", "linear")
 NOISE_MODELS = ("gaussian", "rigid")
+X0_UPDATES = ("soft", "hard")
+RENOISE = ("ddim", "fresh")
 SPACINGS = ("trailing", "linspace", "diffreg")
 
 _DDPM_T = 1000  # the T that DDPM's linear beta range (1e-4, 0.02) was tuned for
@@ -422,6 +424,8 @@ class DDIMSampler:
         generator: Optional[torch.Generator] = None,
         variance_noise: Optional[Tensor] = None,
         in_place: bool = False,
+        noise_model: str = "gaussian",
+        rigid_eta: float = 1.5,
     ) -> StepOutput:
         """One reverse step from ``timesteps[index]`` to ``prev_timesteps[index]``.
 
@@ -438,6 +442,9 @@ class DDIMSampler:
                 returned) instead of allocating: two fewer full-size temporaries. Bitwise equal
                 to the out-of-place step (the same operations in the same order). For a sampling
                 loop that owns ``x_t``; not for a tensor that autograd needs.
+            noise_model, rigid_eta: the model z is drawn from (with sigma > 0 and no
+                ``variance_noise``): the one the denoiser was trained with, so that the
+                re-noised sample looks like the training inputs.
 
         Returns:
             StepOutput(prev_sample, x0_pred), in ``x_t``'s dtype. When the step ends at the clean
@@ -474,8 +481,9 @@ class DDIMSampler:
         if sigma > 0:
             if variance_noise is None:
                 z = sample_noise(
-                    x_t.shape, "gaussian", generator=generator, device=x_t.device, dtype=x_t.dtype
-                )
+                    x_t.shape, noise_model, generator=generator, device=x_t.device,
+                    dtype=x_t.dtype, rigid_eta=rigid_eta,
+                )  # fmt: skip
                 z = z.mul_(sigma) if in_place else sigma * z  # a fresh draw: ours to scale
             else:
                 z = sigma * variance_noise.to(x_t.dtype)

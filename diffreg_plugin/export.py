@@ -6,10 +6,10 @@ the condition inside, so the traced program is exactly the eager one:
 
 - :class:`DenoiseStep`: one denoise step, ``(x_t, t, feats0, feats1, mask0, mask1[, pos0, pos1])
   -> matrix (B, M, N)``, the same as ``head(x_t, t, cond).matrix``;
-- :class:`UnrolledSampler`: ``num_steps`` deterministic DDIM steps (eta = 0) with timesteps fixed
-  at construction, from given initial noise (and, for a warm start, a given initial matrix); the
-  same as ``head.sample(cond, num_steps, generator=g)`` when the noise is drawn from ``g`` with
-  :meth:`UnrolledSampler.initial_noise`.
+- :class:`UnrolledSampler`: ``num_steps`` steps of the head's chain (eta = 0) with timesteps fixed
+  at construction, from given noise (and, for a warm start, a given initial matrix); the same as
+  ``head.sample(cond, num_steps, generator=g)`` when the noise is drawn from ``g`` with
+  :meth:`UnrolledSampler.noise_inputs`.
 
 :func:`export_denoise_step` / :func:`export_sampler` run ``torch.export.export`` with dynamic
 B, M and N (``torch.export.Dim``); :func:`export_onnx` writes an ONNX file (needs the ``onnx``
@@ -37,6 +37,7 @@ from torch import Tensor, nn
 
 from .api import MatchingCondition, MatchingMatrixDenoiser
 from .diffusion import DDIMSampler, sample_noise
+from .geometry import mutual_max_mask
 
 __all__ = [
     "DenoiseStep",
@@ -53,6 +54,7 @@ _AXES = {
     "x_t": ("B", "M", "N"),
     "noise": ("B", "M", "N"),
     "init": ("B", "M", "N"),
+    "step_noise": (None, "B", "M", "N"),
     "t": ("B",),
     "feats0": ("B", "M"),
     "feats1": ("B", "N"),
@@ -120,13 +122,17 @@ class DenoiseStep(nn.Module):
 
 
 class UnrolledSampler(nn.Module):
-    """``num_steps`` deterministic DDIM steps of ``head`` with fixed timesteps (eta = 0).
+    """``num_steps`` steps of ``head``'s reverse chain with fixed timesteps (eta = 0).
 
-    The timesteps are those of ``head.sample(cond, num_steps, spacing=..., start_t=...)``; the
-    loop is unrolled when traced. Without ``warm_start`` sampling starts from ``noise`` at
-    ``start_t`` (default T - 1). With ``warm_start`` the forward also takes ``init`` (B, M, N),
-    the host's matrix, noised to ``start_t`` (default ``config.warm_start_t``) with ``noise``,
-    as ``head.sample(cond, num_steps, init=init)`` does.
+    The timesteps and the update are those of ``head.sample(cond, num_steps, spacing=...,
+    start_t=..., x0_update=..., renoise=...)``; the loop is unrolled when traced. Without
+    ``warm_start`` sampling starts from ``noise`` at ``start_t`` (default T - 1). With
+    ``warm_start`` the forward also takes ``init`` (B, M, N), the host's matrix, noised to
+    ``start_t`` (default ``config.warm_start_t``) with ``noise``, as ``head.sample(cond,
+    num_steps, init=init)`` does. With ``renoise="fresh"`` every step but the last re-noises
+    its estimate with a slice of ``step_noise`` (R, B, M, N), R = :attr:`renoise_steps`:
+    an exported graph draws no random numbers, so the noise is an input
+    (:meth:`noise_inputs` draws what ``head.sample`` draws from a generator).
 
     Args:
         head: the denoiser (shared, not copied).
@@ -135,6 +141,7 @@ class UnrolledSampler(nn.Module):
         start_t: the first timestep (see above).
         warm_start: take an ``init`` matrix.
         extras: static ``cond.extras``, as for :class:`DenoiseStep`.
+        x0_update, renoise: the chain's update; default the head's config.
     """
 
     def __init__(
@@ -146,27 +153,41 @@ class UnrolledSampler(nn.Module):
         start_t: Optional[int] = None,
         warm_start: bool = False,
         extras: Optional[Mapping[str, Any]] = None,
+        x0_update: Optional[str] = None,
+        renoise: Optional[str] = None,
     ) -> None:
         super().__init__()
         self.head = _check_head(head)
+        cfg = head.config
         self.extras = dict(extras or {})
         self.warm_start = bool(warm_start)
+        self.hard = (cfg.x0_update if x0_update is None else x0_update) == "hard"
+        self.fresh = (cfg.renoise if renoise is None else renoise) == "fresh"
         if self.warm_start and start_t is None:
-            start_t = head.config.warm_start_t
+            start_t = cfg.warm_start_t
         self._sampler = DDIMSampler(head.schedule)  # a plain attribute: no extra buffers
         steps = self._sampler.set_timesteps(
-            num_steps, spacing=spacing or head.config.spacing, start_t=start_t
+            num_steps, spacing=spacing or cfg.spacing, start_t=start_t
         )
         self.timesteps: tuple[int, ...] = tuple(int(s) for s in steps)
-        # DDIMSampler.step's arithmetic with Python constants (it reads a tensor of the
-        # previous timesteps, which export cannot): (c_x0, c_xt) per step, None at the clean end
+        table = head.schedule.alphas_cumprod.detach().double()
+
+        def q_coefficients(step: int) -> tuple[float, float]:  # q_sample's, in float64
+            alpha = float(table[step])
+            return math.sqrt(alpha), math.sqrt(1.0 - alpha)
+
+        # Each step's update with Python constants (DDIMSampler.step reads a tensor of the
+        # previous timesteps, which export cannot): ddim (c_x0, c_xt) or fresh (c0, c1) of
+        # q_sample at the previous timestep; None at the clean end (the sample is the estimate)
         self._coefficients = tuple(
-            None if int(prev) < 0 else self._sampler.coefficients(i, 0.0)[:2]
+            None if int(prev) < 0
+            else q_coefficients(int(prev)) if self.fresh
+            else self._sampler.coefficients(i, 0.0)[:2]
             for i, prev in enumerate(self._sampler.prev_timesteps)
-        )
-        alpha = float(head.schedule.alphas_cumprod.detach().double()[self.timesteps[0]])
-        # the warm start's q_sample coefficients, in float64 like q_sample's
-        self._c_init, self._c_noise = math.sqrt(alpha), math.sqrt(1.0 - alpha)
+        )  # fmt: skip
+        self.renoise_steps = sum(c is not None for c in self._coefficients) if self.fresh else 0
+        # the warm start's q_sample coefficients
+        self._c_init, self._c_noise = q_coefficients(self.timesteps[0])
 
     def initial_noise(
         self,
@@ -179,13 +200,28 @@ class UnrolledSampler(nn.Module):
         """The noise ``head.sample`` draws first with ``generator``: (B, M, N)."""
         cfg = self.head.config
         return sample_noise(
-            tuple(shape),
-            cfg.noise,
-            generator=generator,
-            device=device,
-            dtype=dtype,
+            tuple(shape), cfg.noise, generator=generator, device=device, dtype=dtype,
             rigid_eta=cfg.rigid_eta,
-        )
+        )  # fmt: skip
+
+    def noise_inputs(
+        self,
+        shape: Sequence[int],
+        *,
+        generator: Optional[torch.Generator] = None,
+        device: Optional[Union[torch.device, str]] = None,
+        dtype: Optional[torch.dtype] = None,
+    ) -> dict:
+        """``{"noise": (B, M, N)}`` plus, with fresh re-noising, ``"step_noise"`` (R, B, M,
+        N): the draws ``head.sample`` makes from ``generator``, in its order."""
+        draws = [
+            self.initial_noise(shape, generator=generator, device=device, dtype=dtype)
+            for _ in range(1 + self.renoise_steps)
+        ]
+        out = {"noise": draws[0]}
+        if self.renoise_steps:
+            out["step_noise"] = torch.stack(draws[1:])
+        return out
 
     def forward(
         self,
@@ -197,34 +233,55 @@ class UnrolledSampler(nn.Module):
         pos0: Optional[Tensor] = None,
         pos1: Optional[Tensor] = None,
         init: Optional[Tensor] = None,
+        step_noise: Optional[Tensor] = None,
     ) -> Tensor:
         """The sampled matrix (B, M, N): the last step's E0 estimate.
 
         Args:
-            noise: initial noise (B, M, N) (see :meth:`initial_noise`).
+            noise: initial noise (B, M, N) (see :meth:`noise_inputs`).
             feats0, feats1, mask0, mask1, pos0, pos1: the condition, as for :class:`DenoiseStep`.
             init: the warm-start matrix (B, M, N); required with ``warm_start``, else None.
+            step_noise: (R, B, M, N) with R = :attr:`renoise_steps` > 0, else None.
         """
         if (init is not None) != self.warm_start:
             raise ValueError(
                 "init: expected a (B, M, N) matrix with warm_start=True and None without"
             )
+        if (step_noise is not None) != (self.renoise_steps > 0):
+            raise ValueError(
+                f"step_noise: expected ({self.renoise_steps}, B, M, N) noise with fresh "
+                "re-noising and None without (see noise_inputs)"
+            )
         cond = MatchingCondition(
             feats0, feats1, mask0, mask1, pos0=pos0, pos1=pos1, extras=self.extras
         )
+        threshold = self.head.config.x0_threshold
         B = noise.shape[0]
         x = noise.to(cond.dtype)
         if init is not None:
-            x0 = init.to(cond.dtype).masked_fill(~cond.pair_mask, 0.0)
-            x = self._c_init * x0 + self._c_noise * x  # q_sample(init, start_t, noise=noise)
+            x0 = init.to(cond.dtype)
+            if self.hard:
+                x0 = mutual_max_mask(x0, cond.mask0, cond.mask1, threshold).to(cond.dtype)
+            x0 = x0.masked_fill(~cond.pair_mask, 0.0)
+            x = self._c_noise * x + self._c_init * x0  # q_sample(init, start_t, noise=noise)
         estimate = x
+        renoised = 0
         for index, step in enumerate(self.timesteps):
             t = torch.full((B,), step, dtype=torch.int64, device=noise.device)
             estimate = self.head(x, t, cond).matrix
             coefficients = self._coefficients[index]
-            if coefficients is not None:  # else the clean end: the sample is the estimate
+            if coefficients is None:  # the clean end: the sample is the estimate
+                continue
+            x0 = estimate.to(x.dtype)
+            if self.hard:
+                x0 = mutual_max_mask(x0, cond.mask0, cond.mask1, threshold).to(x.dtype)
+            if self.fresh:
+                c0, c1 = coefficients  # as q_sample(x0, prev, noise=step_noise[renoised])
+                x = step_noise[renoised].to(x.dtype) * c1 + c0 * x0
+                renoised += 1
+            else:
                 c_x0, c_xt = coefficients
-                x = torch.add(x * c_xt, estimate.to(x.dtype), alpha=c_x0)  # as DDIMSampler
+                x = torch.add(x * c_xt, x0, alpha=c_x0)  # as DDIMSampler
         return estimate
 
 
@@ -238,6 +295,7 @@ def example_inputs(
     positions: Optional[bool] = None,
     sampler: bool = False,
     warm_start: bool = False,
+    renoise_steps: int = 0,
     generator: Optional[torch.Generator] = None,
 ) -> dict:
     """Random example inputs (keyword dict) for :class:`DenoiseStep` or :class:`UnrolledSampler`.
@@ -249,6 +307,8 @@ def example_inputs(
             (heads whose class name contains "3D").
         sampler: inputs of :class:`UnrolledSampler` (``noise``) instead of ``x_t``, ``t``.
         warm_start: also ``init`` (with ``sampler``).
+        renoise_steps: R > 0 adds ``step_noise`` (R, B, M, N) (with ``sampler``; see
+            :attr:`UnrolledSampler.renoise_steps`).
         generator: random generator.
     """
     g = generator
@@ -278,6 +338,8 @@ def example_inputs(
         inputs.update(pos0=randn(B, M, 3), pos1=randn(B, N, 3))
     if sampler and warm_start:
         inputs["init"] = torch.rand(B, M, N, generator=g, dtype=dtype).to(device)
+    if sampler and renoise_steps:
+        inputs["step_noise"] = randn(renoise_steps, B, M, N)
     return inputs
 
 
@@ -298,7 +360,9 @@ def dynamic_shapes(
         if name not in _AXES:
             raise ValueError(f"inputs: unknown argument {name!r}; expected some of {list(_AXES)}")
         axes = _AXES[name]
-        spec[name] = None if value is None else {i: dims[a] for i, a in enumerate(axes)}
+        spec[name] = (
+            None if value is None else {i: dims[a] for i, a in enumerate(axes) if a is not None}
+        )
     return spec
 
 
@@ -350,11 +414,14 @@ def export_sampler(
         num_steps: S.
         inputs: keyword example inputs (default :func:`example_inputs` with ``sampler=True``).
         dynamic, strict: as for :func:`export_denoise_step`.
-        **sampler_options: spacing, start_t, warm_start, extras of :class:`UnrolledSampler`.
+        **sampler_options: spacing, start_t, warm_start, extras, x0_update, renoise of
+            :class:`UnrolledSampler`.
     """
     module = UnrolledSampler(head, num_steps, **sampler_options)
     if inputs is None:
-        inputs = example_inputs(head, sampler=True, warm_start=module.warm_start)
+        inputs = example_inputs(
+            head, sampler=True, warm_start=module.warm_start, renoise_steps=module.renoise_steps
+        )
     return _export(module, inputs, dynamic, strict)
 
 

@@ -19,6 +19,7 @@ from ._checks import check_mask, check_same_device, check_tensor, is_tracing
 __all__ = [
     "Matches",
     "extract_matches",
+    "mutual_max_mask",
     "ProcrustesResult",
     "weighted_procrustes",
     "apply_transform",
@@ -55,6 +56,7 @@ def extract_matches(
     threshold: float = 0.2,
     mutual: bool = True,
     topk: Optional[int] = None,
+    confidence: Optional[Tensor] = None,
 ) -> Matches:
     """Read matches off a matching matrix.
 
@@ -70,6 +72,10 @@ def extract_matches(
         threshold: keep entries strictly above this value.
         mutual: keep only mutual nearest neighbours (row and column maximum).
         topk: None, or an int >= 1: at most this many matches per item.
+        confidence: (B, M, N) floating, optional: the score to report (and sort and keep
+            ``topk`` by) instead of the matrix entry, e.g. ``SampleOutput.agreement``, the
+            share of sampled chains that contain each match. The matches are still chosen on
+            ``matrix``.
 
     Returns:
         Matches(b, i, j, score), each (K,), sorted by (b, score descending); K = 0 (with the
@@ -88,28 +94,53 @@ def extract_matches(
             raise TypeError(f"topk: expected None or an int >= 1, got {type(topk).__name__}")
         if topk < 1:
             raise ValueError(f"topk: expected None or an int >= 1, got {topk}")
+    if confidence is not None:
+        check_tensor("confidence", confidence, (B, M, N), floating=True, finite=True)
+        check_same_device(matrix=matrix, confidence=confidence)
+    scores = matrix if confidence is None else confidence
     if matrix.numel() == 0:
         empty = torch.zeros(0, dtype=torch.int64, device=matrix.device)
-        return Matches(empty, empty.clone(), empty.clone(), matrix.new_zeros(0))
+        return Matches(empty, empty.clone(), empty.clone(), scores.new_zeros(0))
 
-    values = matrix.detach()
+    keep = _keep_mask(matrix.detach(), mask0, mask1, threshold, mutual)
+    if topk is not None and topk < M * N:
+        flat = scores.detach().masked_fill(~keep, float("-inf")).reshape(B, M * N)
+        best = torch.sort(flat, dim=1, descending=True, stable=True).indices[:, :topk]
+        chosen = torch.zeros_like(keep.reshape(B, M * N)).scatter_(1, best, True)
+        keep &= chosen.reshape(B, M, N)
+    b, i, j = keep.nonzero(as_tuple=True)
+    score = scores[b, i, j]
+    # nonzero() is row-major; two stable sorts give (b, score descending, then i, j).
+    order = torch.sort(score.detach(), descending=True, stable=True).indices
+    order = order[torch.sort(b[order], stable=True).indices]
+    return Matches(b[order], i[order], j[order], score[order])
+
+
+def _keep_mask(values: Tensor, mask0: Tensor, mask1: Tensor, threshold: float, mutual: bool):
     valid = mask0[:, :, None] & mask1[:, None, :]
     keep = valid & (values > threshold)
     if mutual:
         masked = values.masked_fill(~valid, float("-inf"))
         keep &= masked == masked.amax(dim=2, keepdim=True)
         keep &= masked == masked.amax(dim=1, keepdim=True)
-    if topk is not None and topk < M * N:
-        flat = values.masked_fill(~keep, float("-inf")).reshape(B, M * N)
-        best = torch.sort(flat, dim=1, descending=True, stable=True).indices[:, :topk]
-        chosen = torch.zeros_like(keep.reshape(B, M * N)).scatter_(1, best, True)
-        keep &= chosen.reshape(B, M, N)
-    b, i, j = keep.nonzero(as_tuple=True)
-    score = matrix[b, i, j]
-    # nonzero() is row-major; two stable sorts give (b, score descending, then i, j).
-    order = torch.sort(score.detach(), descending=True, stable=True).indices
-    order = order[torch.sort(b[order], stable=True).indices]
-    return Matches(b[order], i[order], j[order], score[order])
+    return keep
+
+
+def mutual_max_mask(matrix: Tensor, mask0: Tensor, mask1: Tensor, threshold: float = 0.1) -> Tensor:
+    """The hard matches of a matrix: valid entries above ``threshold`` that are mutual maxima.
+
+    The 0/1 matrix every training input of a head is built from; :meth:`sample` re-noises it
+    instead of a soft estimate with ``x0_update="hard"``.
+
+    Args:
+        matrix: (B, M, N) floating, finite.
+        mask0: (B, M) bool. mask1: (B, N) bool (True = valid).
+        threshold: keep entries strictly above it.
+
+    Returns:
+        (B, M, N) bool; tied maxima are all kept (as :func:`extract_matches`).
+    """
+    return _keep_mask(matrix, mask0, mask1, threshold, True)
 
 
 # ----- Procrustes ---------------------------------------------------------------------------------

@@ -288,6 +288,7 @@ EMBEDDINGS = Registry(
 DENOISERS = Registry("denoiser", "diffreg_plugin.denoisers", ("diffreg_plugin.denoisers",))
 ADAPTERS = Registry("adapter", "diffreg_plugin.adapters", ("diffreg_plugin.adapters",))
 LOSSES = Registry("loss", "diffreg_plugin.losses", ("diffreg_plugin.losses",))
+SCORERS = Registry("scorer", "diffreg_plugin.scorers", ("diffreg_plugin.hypotheses",))
 
 REGISTRIES = {
     "projections": PROJECTIONS,
@@ -295,6 +296,7 @@ REGISTRIES = {
     "denoisers": DENOISERS,
     "adapters": ADAPTERS,
     "losses": LOSSES,
+    "scorers": SCORERS,
 }
 
 

@@ -48,8 +48,8 @@ def reference_sample(head, i: dict, num_steps: int, seed: int, **options):
 
 def with_noise(sampler, i: dict, seed: int) -> dict:
     B, M, N = i["noise"].shape
-    noise = sampler.initial_noise((B, M, N), generator=torch.Generator().manual_seed(seed))
-    return dict(i, noise=noise)
+    noise = sampler.noise_inputs((B, M, N), generator=torch.Generator().manual_seed(seed))
+    return dict(i, **noise)
 
 
 # ----- eager: the tensor-only modules are the head ----------------------------------------------
@@ -69,13 +69,16 @@ def test_denoise_step_equals_the_heads_forward(name):
 @pytest.mark.parametrize("name", ["generic", "rigid3d"])
 @pytest.mark.parametrize("warm", [False, True])
 @pytest.mark.parametrize("spacing", ["trailing", "diffreg"])
-def test_unrolled_sampler_equals_head_sample(name, warm, spacing):
-    head = make_head(name)
+@pytest.mark.parametrize("chain", [("hard", "fresh"), ("soft", "ddim"), ("hard", "ddim")])
+def test_unrolled_sampler_equals_head_sample(name, warm, spacing, chain):
+    x0_update, renoise = chain
+    head = make_head(name, x0_update=x0_update, renoise=renoise)
     sampler = X.UnrolledSampler(head, 3, warm_start=warm, spacing=spacing)
     expected = reference_sample(
         head, inputs(head, 2, 6, 5, sampler=True, warm_start=warm), 3, 7, spacing=spacing
     )
     assert sampler.timesteps == tuple(expected.timesteps.tolist())
+    assert sampler.renoise_steps == (3 - (spacing != "diffreg") if renoise == "fresh" else 0)
     for B, M, N in [(2, 6, 5), (1, 4, 7)]:
         i = with_noise(sampler, inputs(head, B, M, N, sampler=True, warm_start=warm), seed=7)
         with torch.no_grad():
@@ -92,6 +95,10 @@ def test_unrolled_sampler_arguments():
         X.UnrolledSampler(head, 2, warm_start=True)(**i)
     with pytest.raises(ValueError, match="init"):
         X.UnrolledSampler(head, 2)(**i, init=torch.rand(2, 4, 4))
+    with pytest.raises(ValueError, match="step_noise"):  # fresh re-noising needs its noise
+        X.UnrolledSampler(head, 2)(**i)
+    i = inputs(head, 2, 4, 4, sampler=True, renoise_steps=1)
+    assert i["step_noise"].shape == (1, 2, 4, 4)
     with pytest.raises(TypeError, match="MatchingMatrixDenoiser"):
         X.DenoiseStep(torch.nn.Linear(2, 2))
     with pytest.raises(ValueError, match="unknown argument"):
@@ -142,7 +149,7 @@ def test_exported_step_matches_eager_for_other_sizes(exported_step):
 def test_exported_unrolled_sampler_matches_head_sample():
     head = make_head(sinkhorn_iters=2)
     sampler = X.UnrolledSampler(head, 2)
-    program = X.export_sampler(head, 2, inputs(head, 2, 6, 5, sampler=True))
+    program = X.export_sampler(head, 2, inputs(head, 2, 6, 5, sampler=True, renoise_steps=1))
     for B, M, N in [(2, 6, 5), (1, 3, 8), (3, 2, 2)]:
         i = with_noise(sampler, inputs(head, B, M, N, sampler=True), seed=B + M + N)
         with torch.no_grad():
@@ -163,7 +170,10 @@ def test_export_rigid3d_step_and_warm_sampler():
         torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-6)
     sampler = X.UnrolledSampler(head, 2, warm_start=True)
     program = X.export_sampler(
-        head, 2, inputs(head, 2, 6, 5, sampler=True, warm_start=True), warm_start=True
+        head,
+        2,
+        inputs(head, 2, 6, 5, sampler=True, warm_start=True, renoise_steps=1),
+        warm_start=True,
     )
     for B, M, N in [(2, 6, 5), (1, 4, 7)]:
         i = with_noise(sampler, inputs(head, B, M, N, sampler=True, warm_start=True), seed=3)
@@ -185,11 +195,12 @@ def test_onnx_matches_eager(tmp_path, what):
     sampler = what == "sampler"
     module = X.UnrolledSampler(head, 2) if sampler else X.DenoiseStep(head)
     path = tmp_path / f"{what}.onnx"
-    X.export_onnx(module, inputs(head, 2, 6, 5, sampler=sampler), path)
+    R = module.renoise_steps if sampler else 0
+    X.export_onnx(module, inputs(head, 2, 6, 5, sampler=sampler, renoise_steps=R), path)
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     assert [x.name for x in session.get_inputs()][:1] == ["noise" if sampler else "x_t"]
     for B, M, N in [(2, 6, 5), (1, 3, 9), (3, 7, 2)]:
-        i = inputs(head, B, M, N, seed=M, sampler=sampler)
+        i = inputs(head, B, M, N, seed=M, sampler=sampler, renoise_steps=R)
         (out,) = session.run(None, {k: v.numpy() for k, v in i.items()})
         with torch.no_grad():
             ref = module(**i)

@@ -419,6 +419,7 @@ def test_global_registries():
         "denoisers",
         "adapters",
         "losses",
+        "scorers",
     ]
     for key, registry in reg_mod.REGISTRIES.items():
         assert registry.group == f"diffreg_plugin.{key}"

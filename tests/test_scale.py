@@ -17,6 +17,7 @@ import math
 import pytest
 import torch
 
+import diffreg_plugin as drp
 import diffreg_plugin.projections as P
 from diffreg_plugin import cli
 from diffreg_plugin.api import MatchingCondition, create_denoiser
@@ -268,7 +269,15 @@ def test_in_place_step_equals_out_of_place_bitwise(spacing, eta):
 def _reference_sample(
     head, cond, num_steps, init=None, start_t=None, generator=None, eta=0.0, spacing=None
 ):
-    """``sample`` as it was: out-of-place steps, every step taken (the pre-issue-5 loop)."""
+    """``sample`` as it was: out-of-place steps, every step taken (the pre-issue-5 loop),
+    with the head's ``x0_update`` and ``renoise`` written out."""
+    cfg = head.config
+
+    def update(estimate):
+        if cfg.x0_update == "soft":
+            return estimate
+        return drp.mutual_max_mask(estimate, cond.mask0, cond.mask1, cfg.x0_threshold).float()
+
     B, M, N = cond.shape
     if init is not None and start_t is None:
         start_t = head.config.warm_start_t
@@ -286,7 +295,7 @@ def _reference_sample(
         )
     else:
         x = q_sample(
-            init.masked_fill(~cond.pair_mask, 0.0),
+            update(init).masked_fill(~cond.pair_mask, 0.0),
             timesteps[:1].expand(B),
             head.config.noise,
             schedule=head.schedule,
@@ -297,7 +306,17 @@ def _reference_sample(
         for index in range(len(timesteps)):
             t = timesteps[index : index + 1].expand(B)
             estimate = head(x, t, cond).matrix
-            x = sampler.step(estimate, index, x, eta=eta, generator=generator).prev_sample
+            prev = int(sampler.prev_timesteps[index])
+            if cfg.renoise == "ddim":
+                x = sampler.step(
+                    update(estimate), index, x, eta=eta, generator=generator,
+                    noise_model=cfg.noise, rigid_eta=cfg.rigid_eta,
+                ).prev_sample  # fmt: skip
+            elif prev >= 0:
+                x = q_sample(
+                    update(estimate), torch.full((B,), prev), cfg.noise, schedule=head.schedule,
+                    generator=generator, rigid_eta=cfg.rigid_eta,
+                ).x_t  # fmt: skip
     return estimate
 
 
@@ -318,13 +337,16 @@ def test_q_sample_in_place_equals_out_of_place_bitwise(noise_model):
 @pytest.mark.parametrize("warm", [False, True])
 @pytest.mark.parametrize("spacing, eta", [("trailing", 0.0), ("diffreg", 1.0)])
 @pytest.mark.parametrize("masked", [False, True])
-def test_sample_equals_the_reference_loop_bitwise(kind, warm, spacing, eta, masked):
+@pytest.mark.parametrize("chain", [("soft", "ddim"), ("hard", "ddim"), ("hard", "fresh")])
+def test_sample_equals_the_reference_loop_bitwise(kind, warm, spacing, eta, masked, chain):
+    x0_update, renoise = chain
+    if renoise == "fresh":
+        eta = 0.0  # fresh re-noising draws all of the next sample's noise itself
     with torch.random.fork_rng():
         torch.manual_seed(0)
-        if kind == "generic":
-            head = create_denoiser("generic", feat_dim=8, d_model=16, n_layers=2).eval()
-        else:
-            head = create_denoiser("image2d", feat_dim=8, d_model=16, n_layers=2).eval()
+        head = create_denoiser(
+            kind, feat_dim=8, d_model=16, n_layers=2, x0_update=x0_update, renoise=renoise
+        ).eval()
     h, w = 4, 5
     mask0 = torch.ones(2, h * w, dtype=torch.bool)
     mask0[1, -5:] = not masked

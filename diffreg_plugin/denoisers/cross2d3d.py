@@ -22,6 +22,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Optional
 
+from ..api import MatchingCondition
+from ..embeddings2d3d import image_size, intrinsics
 from ..registry import DENOISERS
 from .generic import GenericConfig, GenericDenoiser
 
@@ -91,3 +93,14 @@ class Cross2D3DDenoiser(GenericDenoiser):
             "position_scale": cfg.position_scale,
             "refine_steps": cfg.pnp_refine_steps,
         }
+
+    def repeat_condition(self, cond: MatchingCondition, k: int) -> MatchingCondition:
+        """Repeat each item ``k`` times; a shared (3, 3) ``K`` or ``(h, w)`` image size is first
+        expanded to one row per item, so that it is not mistaken for per-item values."""
+        extras = dict(cond.extras)
+        if "K" in extras:
+            K = intrinsics(cond)
+            extras["K"] = K
+            if "image_size" in extras:
+                extras["image_size"] = image_size(cond, K).flip(-1)
+        return dataclasses.replace(cond, extras=extras).repeat_items(k)

@@ -34,6 +34,12 @@ class Rigid3DConfig(GenericConfig):
         3DMatch, 0.04 m on 4DMatch); handed to the embedding unless ``embedding_options`` sets it.
     rotary_logits: apply the rotary codes to the projected features before the logits' dot
         product (Lepard's and the official code's matching head); off = plain ``<W0 f0, W1 f1>``.
+    mass_channel: add the row/column mass of the projected noisy matrix to the tokens (the
+        embeddings' ``mass_embedding``). Off by default, as in the official code: for noised
+        0/1 inputs at low t the mass tells exactly which rows match, so the head learns to copy
+        it, and it reads "unmatched" on soft estimates.
+    scorer: ``rigid_inliers`` (rigid3d) / ``isometry`` (deformable3d) pick the best of
+        ``num_samples`` chains; their ``radius`` defaults to ``voxel_size``.
 
     Defaults: d_model 96 (divisible by 6 for the 3 rotary axes and by 4 heads with an even head
     width), 6 layers (the official denoiser: self/cross x 3), rigid noise, Sinkhorn with 10
@@ -52,6 +58,8 @@ class Rigid3DConfig(GenericConfig):
     feat_dim: int = 96
     voxel_size: float = 0.08
     rotary_logits: bool = False
+    mass_channel: bool = False
+    scorer: str = "rigid_inliers"
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -76,6 +84,7 @@ class Deformable3DConfig(Rigid3DConfig):
     noise: str = "gaussian"
     embedding: str = "flow_rotary"
     voxel_size: float = 0.04
+    scorer: str = "isometry"
 
 
 @DENOISERS.register("rigid3d")
@@ -90,7 +99,12 @@ class Rigid3DDenoiser(GenericDenoiser):
     config_class = Rigid3DConfig
 
     def embedding_defaults(self) -> dict:
-        return {"voxel_size": self.config.voxel_size}
+        return {"voxel_size": self.config.voxel_size, "mass_embedding": self.config.mass_channel}
+
+    def scorer_defaults(self) -> dict:
+        if self.config.scorer in ("rigid_inliers", "isometry"):
+            return {"radius": self.config.voxel_size}
+        return {}
 
     def logits(self, tokens: Tokens, cond: MatchingCondition) -> Tensor:
         """``<W0 f0, W1 f1> / sqrt(d)``, (B, M, N), optionally with the rotary codes applied."""

@@ -1,0 +1,140 @@
+"""Scorers of sampled hypotheses: which of K sampled chains explains the pair best.
+
+``sample(cond, num_samples=K)`` draws K independent chains per item and keeps the one its
+scorer rates highest. A scorer is registered in ``SCORERS`` (entry-point group
+``diffreg_plugin.scorers``) and called as::
+
+    scorer(matrix, cond, *, threshold, **options) -> (B,) float
+
+with ``matrix (B, M, N)`` one estimate per item (the chains are items of a repeated
+condition), ``threshold`` the head's hard-match threshold, and ``options`` the head's
+``scorer_options``. Higher is better. Every scorer reads the hard matches (mutual maxima above
+``threshold``, :func:`~diffreg_plugin.geometry.mutual_max_mask`) so that a chain is judged by
+what its read-out would return.
+
+- ``confidence``: the summed matrix value of the hard matches (any task, no geometry).
+- ``rigid_inliers``: the most hard matches one rigid motion explains within ``radius`` (a
+  batched RANSAC over 3-match hypotheses); needs ``cond.pos0``/``pos1`` (B, L, 3).
+- ``isometry``: hard matches whose distances to their ``k`` nearest matched neighbours are
+  kept within ``radius`` by the match (locally rigid, non-rigid motions); needs positions.
+"""
+
+from __future__ import annotations
+
+import numbers
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from .api import MatchingCondition
+from .geometry import mutual_max_mask, weighted_procrustes
+from .registry import SCORERS
+
+__all__ = ["confidence_score", "rigid_inlier_score", "isometry_score"]
+
+
+def _hard_partners(matrix: Tensor, cond: MatchingCondition, threshold: float, name: str):
+    """(matched (B, M) bool, x (B, M, D) source points, y (B, M, D) their hard partners)."""
+    if cond.pos0 is None or cond.pos1 is None:
+        raise ValueError(f"scorer {name!r} needs cond.pos0 and cond.pos1 (B, L, D)")
+    hard = mutual_max_mask(matrix, cond.mask0, cond.mask1, threshold)
+    matched = hard.any(-1)
+    j = hard.to(torch.uint8).argmax(-1)  # the partner of a matched row; 0 elsewhere (unused)
+    dtype = torch.promote_types(cond.pos0.dtype, torch.float32)
+    x = cond.pos0.to(dtype)
+    y = torch.gather(cond.pos1.to(dtype), 1, j[..., None].expand(-1, -1, cond.pos1.shape[-1]))
+    return matched, x, y
+
+
+def _positive(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not value > 0:
+        raise ValueError(f"{name}: expected a number > 0, got {value!r}")
+    return float(value)
+
+
+def _count(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+        raise ValueError(f"{name}: expected an int >= 1, got {value!r}")
+    return int(value)
+
+
+@SCORERS.register("confidence")
+def confidence_score(matrix: Tensor, cond: MatchingCondition, *, threshold: float = 0.1) -> Tensor:
+    """Summed value of the hard matches of each item, (B,)."""
+    hard = mutual_max_mask(matrix, cond.mask0, cond.mask1, threshold)
+    return (matrix * hard).sum((1, 2))
+
+
+@SCORERS.register("rigid_inliers")
+def rigid_inlier_score(
+    matrix: Tensor,
+    cond: MatchingCondition,
+    *,
+    threshold: float = 0.1,
+    radius: float = 0.08,
+    hypotheses: int = 64,
+    seed: int = 0,
+) -> Tensor:
+    """The most hard matches one rigid motion brings within ``radius``, per item, (B,).
+
+    ``hypotheses`` triplets of hard matches per item are drawn (from a private generator
+    seeded with ``seed``, so the score is deterministic and the global stream untouched) and
+    solved in one batched Procrustes; an item with fewer than 3 hard matches scores its match
+    count. ``radius`` is in the units of ``cond.pos0``/``pos1``.
+    """
+    radius = _positive("radius", radius)
+    hypotheses = _count("hypotheses", hypotheses)
+    matched, x, y = _hard_partners(matrix, cond, threshold, "rigid_inliers")
+    B, M, D = x.shape
+    count = matched.sum(-1)
+    if M == 0:
+        return count.to(x.dtype)
+    enough = count >= 3
+    weights = torch.where(enough[:, None], matched.to(x.dtype), torch.ones_like(x[..., 0]))
+    generator = torch.Generator(device=x.device).manual_seed(int(seed))
+    idx = torch.multinomial(weights, 3 * hypotheses, replacement=True, generator=generator)
+    idx = idx.view(B, hypotheses, 3)
+    take = idx.reshape(B, -1, 1).expand(-1, -1, D)
+    xs = torch.gather(x, 1, take).view(B * hypotheses, 3, D)
+    ys = torch.gather(y, 1, take).view(B * hypotheses, 3, D)
+    fit = weighted_procrustes(xs, ys)
+    R, t = fit.R.view(B, hypotheses, D, D), fit.t.view(B, hypotheses, D)
+    moved = torch.einsum("bhij,bmj->bhmi", R, x) + t[:, :, None, :]
+    close = ((moved - y[:, None]).norm(dim=-1) < radius) & matched[:, None, :]
+    inliers = close.sum(-1).masked_fill(fit.degenerate.view(B, hypotheses), 0)
+    best = inliers.amax(-1)
+    return torch.where(enough, best, count).to(x.dtype)
+
+
+@SCORERS.register("isometry")
+def isometry_score(
+    matrix: Tensor,
+    cond: MatchingCondition,
+    *,
+    threshold: float = 0.1,
+    radius: float = 0.08,
+    k: int = 8,
+) -> Tensor:
+    """Hard matches that keep the distances to most of their ``k`` nearest matched neighbours.
+
+    A match (i, j) counts when, for more than half of the ``k`` matched source points nearest
+    to i, ``| |x_i - x_n| - |y_j - y_n| | < radius`` (a near-isometric motion keeps local
+    distances; wrong matches break them). ``radius`` is in the units of the positions. (B,).
+    """
+    radius = _positive("radius", radius)
+    k = _count("k", k)
+    matched, x, y = _hard_partners(matrix, cond, threshold, "isometry")
+    B, M, _ = x.shape
+    if M < 2:
+        return matched.sum(-1).to(x.dtype)
+    d0 = torch.cdist(x, x)
+    d1 = torch.cdist(y, y)
+    pair = matched[:, :, None] & matched[:, None, :]
+    pair &= ~torch.eye(M, dtype=torch.bool, device=x.device)
+    k = min(k, M - 1)
+    near = d0.masked_fill(~pair, float("inf")).topk(k, dim=-1, largest=False)
+    real = torch.isfinite(near.values)
+    kept = ((near.values - torch.gather(d1, 2, near.indices)).abs() < radius) & real
+    good = matched & (2 * kept.sum(-1) > real.sum(-1)) & real.any(-1)
+    return good.sum(-1).to(x.dtype)

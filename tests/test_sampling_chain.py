@@ -1,0 +1,310 @@
+"""The reverse chain: hard / soft estimates, fresh / DDIM re-noising, self-conditioning,
+multi-hypothesis sampling and its scorers."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+import diffreg_plugin as drp
+from diffreg_plugin.api import MatchingCondition, create_denoiser
+from diffreg_plugin.diffusion import DDIMSampler, NoiseSchedule, q_sample
+from diffreg_plugin.hypotheses import isometry_score, rigid_inlier_score
+
+
+def small_head(name="generic", **overrides):
+    torch.manual_seed(0)
+    options = dict(d_model=12 if "3d" in name else 16, n_layers=2, n_heads=2)
+    options["feat_dim"] = 8
+    options.update(overrides)
+    return create_denoiser(name, **options).eval()
+
+
+def make_cond(B=2, M=6, N=5, C=8, seed=0, positions=False, **kwargs):
+    g = torch.Generator().manual_seed(seed)
+    if positions:
+        kwargs.update(
+            pos0=torch.randn(B, M, 3, generator=g), pos1=torch.randn(B, N, 3, generator=g)
+        )
+    return MatchingCondition(
+        torch.randn(B, M, C, generator=g), torch.randn(B, N, C, generator=g), **kwargs
+    )
+
+
+def permutation(B, M, N, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    gt = torch.zeros(B, M, N)
+    for b in range(B):
+        cols = torch.randperm(N, generator=g)[: min(M, N)]
+        gt[b, torch.arange(min(M, N)), cols] = 1.0
+    return gt
+
+
+class Recorder:
+    """Wraps a head's forward: records every x_t it is given, returns a chosen estimate."""
+
+    def __init__(self, head, estimate):
+        self.inputs, self.head, self.estimate = [], head, estimate
+        self._forward = head.forward
+
+    def __enter__(self):
+        def forward(x_t, t, cond):
+            self.inputs.append((x_t.clone(), t.clone()))
+            out = self._forward(x_t, t, cond)
+            return out._replace(matrix=self.estimate(out.matrix, cond))
+
+        self.head.forward = forward
+        return self
+
+    def __exit__(self, *exc):
+        del self.head.forward
+
+
+# ----- config ------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        ({"x0_update": "round"}, "x0_update"),
+        ({"renoise": "ancestral"}, "renoise"),
+        ({"x0_threshold": 1.0}, "x0_threshold"),
+        ({"x0_threshold": -0.1}, "x0_threshold"),
+        ({"self_condition": 1.5}, "self_condition"),
+        ({"self_condition": True}, "self_condition"),
+    ],
+)
+def test_chain_options_are_validated(overrides, match):
+    with pytest.raises(ValueError, match=match):
+        small_head(**overrides)
+
+
+def test_unknown_scorer_fails_at_construction():
+    with pytest.raises(ValueError, match="scorer"):
+        small_head(scorer="no_such_scorer")
+
+
+def test_defaults_of_the_heads():
+    for name in ("generic", "rigid3d", "deformable3d", "image2d", "cross2d3d"):
+        cfg = drp.DENOISERS.get(name).config_class()
+        assert (cfg.x0_update, cfg.renoise) == ("hard", "fresh"), name
+    assert drp.DENOISERS.get("rigid3d").config_class().scorer == "rigid_inliers"
+    assert drp.DENOISERS.get("deformable3d").config_class().scorer == "isometry"
+    assert small_head("rigid3d").warp.mass0 is None  # no mass channel by default
+    assert small_head("rigid3d", mass_channel=True).warp.mass0 is not None
+
+
+# ----- the chain ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("chain", [("hard", "fresh"), ("soft", "ddim"), ("hard", "ddim")])
+@pytest.mark.parametrize("warm", [False, True])
+def test_an_oracle_ends_exactly_at_the_ground_truth(chain, warm):
+    head = small_head(x0_update=chain[0], renoise=chain[1])
+    cond = make_cond(mask0=torch.tensor([[True] * 6, [True] * 4 + [False] * 2]))
+    gt = permutation(2, 6, 5).masked_fill(~cond.pair_mask, 0.0)
+    init = torch.rand(2, 6, 5) if warm else None
+    with Recorder(head, lambda m, c: gt.clone()):
+        out = head.sample(cond, 3, init=init, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(out.matrix, gt)
+
+
+def test_hard_fresh_steps_see_noised_hard_matches_of_the_estimate():
+    """Every step after the first gets q_sample(hard(estimate), t_prev) with fresh noise."""
+    head = small_head()
+    cond = make_cond()
+    gt = permutation(2, 6, 5)
+    soft = 0.5 * gt + 0.1  # mutual maxima = gt, values far from 0/1
+    schedule = NoiseSchedule("cosine", 1000)
+    with Recorder(head, lambda m, c: soft.clone()) as rec:
+        out = head.sample(cond, 3, generator=torch.Generator().manual_seed(4))
+    g = torch.Generator().manual_seed(4)
+    noise = drp.sample_noise((2, 6, 5), generator=g)
+    assert torch.equal(rec.inputs[0][0], noise)
+    for (x, t), prev in zip(rec.inputs[1:], out.timesteps[1:]):
+        assert int(t[0]) == int(prev)
+        expected = q_sample(gt, t, schedule=schedule, generator=g).x_t
+        assert torch.equal(x, expected)
+
+
+def test_soft_ddim_chain_is_the_plain_ddim_update():
+    head = small_head(x0_update="soft", renoise="ddim")
+    cond = make_cond()
+    soft = 0.5 * permutation(2, 6, 5) + 0.1
+    with Recorder(head, lambda m, c: soft.clone()) as rec:
+        head.sample(cond, 2, generator=torch.Generator().manual_seed(4))
+    sampler = DDIMSampler(head.schedule)
+    sampler.set_timesteps(2)
+    expected = sampler.step(soft, 0, rec.inputs[0][0]).prev_sample
+    assert torch.equal(rec.inputs[1][0], expected)
+
+
+def test_warm_start_is_hardened_with_hard_updates():
+    head = small_head()
+    cond = make_cond()
+    gt = permutation(2, 6, 5)
+    init = 0.3 * gt + 0.05
+    with Recorder(head, lambda m, c: m) as rec:
+        head.sample(cond, 1, init=init, start_t=200, generator=torch.Generator().manual_seed(2))
+    t = torch.full((2,), 200)
+    expected = q_sample(gt, t, schedule=head.schedule, generator=torch.Generator().manual_seed(2))
+    assert torch.equal(rec.inputs[0][0], expected.x_t)
+
+
+def test_eta_needs_ddim_renoising():
+    head = small_head()
+    with pytest.raises(ValueError, match="eta"):
+        head.sample(make_cond(), 2, eta=1.0)
+    out = head.sample(make_cond(), 2, eta=1.0, renoise="ddim")
+    assert torch.isfinite(out.matrix).all()
+    with pytest.raises(ValueError, match="renoise"):
+        head.sample(make_cond(), 2, renoise="sometimes")
+    with pytest.raises(TypeError, match="generator"):
+        head.sample(make_cond(), 2, generator=7)
+
+
+def test_ddpm_steps_draw_the_configured_noise_model():
+    """With eta > 0 the variance noise comes from the head's noise model (rigid: |z| < eta)."""
+    sampler = DDIMSampler(NoiseSchedule("cosine", 1000))
+    sampler.set_timesteps(4)
+    x, x0 = torch.zeros(1, 200, 200), torch.zeros(1, 200, 200)
+    sigma = sampler.coefficients(0, 1.0)[2]
+    g = torch.Generator().manual_seed(0)
+    rigid = sampler.step(x0, 0, x, eta=1.0, generator=g, noise_model="rigid", rigid_eta=1.5)
+    gauss = sampler.step(x0, 0, x, eta=1.0, generator=g)
+    assert rigid.prev_sample.abs().max() < 1.5 * sigma
+    assert gauss.prev_sample.abs().max() > 1.5 * sigma
+
+
+# ----- self-conditioning -------------------------------------------------------------------------
+def test_self_conditioning_trains_every_parameter_and_keeps_the_target():
+    head = small_head(self_condition=1.0).train()
+    cond = make_cond()
+    gt = permutation(2, 6, 5)
+    out = head.training_loss(cond, gt, generator=torch.Generator().manual_seed(0))
+    out.loss.backward()
+    assert torch.isfinite(out.loss)
+    assert all(p.grad is not None for p in head.parameters())
+    off = small_head(self_condition=0.0).train()
+    plain = off.training_loss(cond, gt, generator=torch.Generator().manual_seed(0))
+    assert not torch.equal(plain.loss, out.loss)  # the input was the head's own estimate
+
+
+def test_self_conditioning_off_leaves_the_random_stream_alone():
+    head = small_head().train()
+    cond, gt = make_cond(), permutation(2, 6, 5)
+    g = torch.Generator().manual_seed(3)
+    head.training_loss(cond, gt, generator=g)
+    h = torch.Generator().manual_seed(3)
+    t = torch.randint(0, 1000, (2,), generator=h)
+    drp.sample_noise((2, 6, 5), generator=h)
+    assert torch.equal(torch.rand(3, generator=g), torch.rand(3, generator=h)) and t.numel()
+
+
+# ----- multi-hypothesis sampling -----------------------------------------------------------------
+def test_best_of_k_returns_the_top_scored_chain_and_the_agreement():
+    head = small_head()
+    cond = make_cond(mask1=torch.tensor([[True] * 5, [True] * 3 + [False] * 2]))
+    K = 4
+
+    def last_chain(matrix, c, *, threshold):
+        return torch.arange(matrix.shape[0], dtype=matrix.dtype) % K  # picks chain K - 1
+
+    g = torch.Generator().manual_seed(5)
+    out = head.sample(
+        cond, 2, num_samples=K, scorer=last_chain, generator=g, return_trajectory=True
+    )
+    chains = head.sample(cond.repeat_items(K), 2, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(out.matrix, chains.matrix[K - 1 :: K])
+    assert torch.equal(out.trajectory[-1], out.matrix)
+    assert out.scores.shape == (2, K) and torch.equal(out.scores[0], torch.arange(K).float())
+    hard = drp.mutual_max_mask(chains.matrix, cond.repeat_items(K).mask0,
+                               cond.repeat_items(K).mask1, head.config.x0_threshold)  # fmt: skip
+    assert torch.equal(out.agreement, hard.float().view(2, K, 6, 5).mean(1))
+    assert (out.agreement[1, :, 3:] == 0).all()  # masked columns
+    assert not torch.equal(chains.matrix[0], chains.matrix[1])  # independent noise
+
+
+def test_best_of_k_with_the_registered_scorer_and_bad_scorers():
+    head = small_head()
+    cond = make_cond()
+    out = head.sample(cond, 2, num_samples=3)
+    best = out.scores.argmax(1)
+    assert out.matrix.shape == (2, 6, 5) and best.shape == (2,)
+    assert out.scores.max() <= 6 and (out.agreement >= 0).all() and (out.agreement <= 1).all()
+    assert head.sample(cond, 2).agreement is None
+    with pytest.raises(ValueError, match="scorer"):
+        head.sample(cond, 2, num_samples=2, scorer=lambda m, c, threshold: torch.zeros(3))
+    with pytest.raises(TypeError, match="scorer"):
+        head.sample(cond, 2, num_samples=2, scorer=3)
+    with pytest.raises(ValueError, match="num_samples"):
+        head.sample(cond, 2, num_samples=0)
+
+
+def test_best_of_k_on_empty_sides():
+    head = small_head()
+    cond = make_cond(M=0)
+    out = head.sample(cond, 2, num_samples=3)
+    assert out.matrix.shape == (2, 0, 5) and out.agreement.shape == (2, 0, 5)
+    assert out.scores.shape == (2, 3)
+
+
+def test_agreement_as_extract_matches_confidence():
+    matrix = torch.tensor([[[0.9, 0.0], [0.0, 0.8]]])
+    agreement = torch.tensor([[[0.25, 0.0], [0.0, 1.0]]])
+    m = drp.extract_matches(matrix, threshold=0.1, confidence=agreement)
+    assert m.i.tolist() == [1, 0] and m.score.tolist() == [1.0, 0.25]
+    with pytest.raises(ValueError, match="confidence"):
+        drp.extract_matches(matrix, confidence=torch.zeros(1, 3, 2))
+
+
+def test_repeat_items_repeats_per_item_extras_only():
+    cond = make_cond(B=2, extras={"depth1": torch.arange(10.0).view(2, 5), "hw": (2, 3)})
+    big = cond.repeat_items(3)
+    assert big.shape == (6, 6, 5) and big.extras["hw"] == (2, 3)
+    assert torch.equal(big.extras["depth1"][3:], cond.extras["depth1"][1:].expand(3, 5))
+    assert torch.equal(big.feats0[2], cond.feats0[0])
+
+
+def test_cross2d3d_repeats_a_shared_intrinsics_matrix():
+    head = small_head("cross2d3d", d_model=16, feat_dim1=8)
+    K = torch.tensor([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
+    cond = make_cond(B=3, M=4, N=3, extras={"K": K, "depth1": torch.ones(3, 3)})
+    big = head.repeat_condition(cond, 2)
+    assert big.extras["K"].shape == (6, 3, 3) and torch.equal(big.extras["K"][5], K)
+
+
+# ----- scorers -----------------------------------------------------------------------------------
+def rigid_pair(M=20, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(1, M, 3, generator=g)
+    angle = 0.7
+    R = torch.tensor([[math.cos(angle), -math.sin(angle), 0], [math.sin(angle), math.cos(angle), 0],
+                      [0, 0, 1.0]])  # fmt: skip
+    y = x @ R.T + torch.tensor([0.5, -0.2, 1.0])
+    return MatchingCondition(torch.zeros(1, M, 4), torch.zeros(1, M, 4), pos0=x, pos1=y)
+
+
+@pytest.mark.parametrize("scorer", [rigid_inlier_score, isometry_score])
+def test_geometric_scorers_prefer_consistent_matches(scorer):
+    cond = rigid_pair()
+    right = torch.eye(20)[None]
+    wrong = right.clone()
+    wrong[0, :10] = right[0, torch.randperm(10, generator=torch.Generator().manual_seed(1))]
+    both = torch.cat([right, wrong])
+    pair = cond.repeat_items(2)
+    scores = scorer(both, pair, threshold=0.1, radius=0.05)
+    assert scores[0] == 20 and scores[1] < 15
+    assert scorer(torch.zeros(2, 20, 20), pair, threshold=0.1).tolist() == [0.0, 0.0]
+    with pytest.raises(ValueError, match="pos0"):
+        scorer(
+            right, MatchingCondition(torch.zeros(1, 20, 4), torch.zeros(1, 20, 4)), threshold=0.1
+        )
+    with pytest.raises(ValueError, match="radius"):
+        scorer(right, cond, threshold=0.1, radius=0)
+
+
+def test_rigid3d_best_of_k_uses_the_voxel_size_radius():
+    head = small_head("rigid3d", voxel_size=0.3)
+    assert head.scorer_defaults() == {"radius": 0.3}
+    cond = make_cond(M=6, N=5, positions=True)
+    out = head.sample(cond, 2, num_samples=4)
+    assert out.scores.shape == (2, 4) and (out.scores <= 5).all()
