@@ -191,6 +191,20 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help="output folder (default: results/)",
     )
+    task.add_argument(
+        "--iterations",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="rigid3d/nonrigid3d: training iterations of every learned row (default: 600)",
+    )
+    task.add_argument(
+        "--test-pairs",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="rigid3d/nonrigid3d: test pairs per test set (default: 100)",
+    )
     task.add_argument("--no-progress", action="store_true", help="no progress bars")
     task.add_argument(
         "--save-models",

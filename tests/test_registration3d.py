@@ -63,6 +63,37 @@ def test_quick_run_has_every_row_finite_numbers_files_and_is_reproducible(task, 
     assert (tmp_path / f"{stem}.png").stat().st_size > 0
     again = r3d.run(task, quick=True, seeds=(0,), progress=False, verbose=False, **TINY)
     assert _numbers(again) == _numbers(result)
+    for order in result["ordering"].values():
+        pairs = [(s["from"], s["to"]) for s in order["steps"]]
+        assert pairs == list(zip(r3d.ORDERING, r3d.ORDERING[1:]))
+        assert all(s["lo"] <= s["delta"] <= s["hi"] for s in order["steps"])
+        assert "paired bootstrap" in table
+
+
+def test_ordering_resolves_a_clear_gain_and_a_clear_loss():
+    def rows(values):
+        return {r: {"per_pair": [[{"rmse": v} for v in values[r]]]} for r in values}
+
+    good, bad = [0.0] * 30, [1.0] * 30  # registered on every pair / on none
+    table = rows({"host": bad, "backbone": good, "steps1": good, "stepsk": bad, "best4": bad})
+    result = {"task": "rigid3d", "sets": {"s": {"pairs": 30, "rows": table}}}
+    steps = r3d.ordering(result)["s"]["steps"]
+    assert [s["to"] for s in steps] == ["backbone", "steps1", "stepsk", "best4"]
+    assert steps[0]["resolved"] and steps[0]["delta"] == 1.0
+    assert not steps[1]["resolved"] and not steps[1]["falls"] and steps[1]["holds"]
+    assert steps[2]["falls"] and not steps[2]["holds"]
+
+
+def test_cli_passes_budget_options(monkeypatch):
+    seen = {}
+    monkeypatch.setattr(r3d, "run", lambda task, **kw: seen.update(kw, task=task))
+    args = cli.build_parser().parse_args(
+        ["bench", "rigid3d", "--iterations", "7", "--test-pairs", "12", "--seeds", "3", "4"]
+    )
+    assert r3d.main(args) == 0
+    assert seen["iterations"] == 7 and seen["test_pairs"] == 12 and seen["seeds"] == [3, 4]
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["bench", "rigid3d", "--test-pairs", "0"])
 
 
 def test_config_and_task_errors():

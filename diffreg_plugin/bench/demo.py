@@ -5,11 +5,13 @@ For each task (rigid, non-rigid) the demo loads the shipped weights
 :mod:`diffreg_plugin.bench.train_demo_weights`: a Lepard-style host trained alone, the same
 host trained jointly with the head, and the head), builds example pairs from meshes that no
 model saw in training (fixed seeds), and prints the benchmark's table on them: host alone,
-Diff-Reg(backbone), Diff-Reg(steps=1), Diff-Reg(steps=k), the warm start, and the classical
-baseline. Nothing is trained. It writes ``demo_3d.json`` (every number),
+Diff-Reg(backbone), Diff-Reg(steps=1), Diff-Reg(steps=k), best of 4 and 8 sampled chains, the
+warm start, and the classical baseline. Nothing is trained. It writes ``demo_3d.json`` (every
+number),
 ``demo_correspondences.png`` (the matches of host alone and of the head on one pair per task)
 and ``demo_trajectory_<task>.png`` (the matching matrix over the sampling steps, rows and
-columns in ground-truth order, so that a converging matrix lights up the diagonal).
+columns in ground-truth order, so that a converging matrix lights up the diagonal; each step's
+title gives its ground-truth hits and inlier ratio).
 
 With only a few example pairs and one seed, the table illustrates the pipeline; the
 benchmark (``diffreg bench rigid3d|nonrigid3d``) gives the numbers with seeds and spreads.
@@ -110,7 +112,8 @@ def _views(task: str, modules: dict, cfg: Any, pair: Any, batch: dict, seed: int
         unwrap(host)
     gt = _gt_matrix(batch)
 
-    def matches(conf: torch.Tensor, data: dict, label: str) -> dict:
+    def read(conf: torch.Tensor, data: dict):
+        """Matches of a matrix and which are correct under the ground truth (IR's test)."""
         src_c, tgt_c, index = r3d.read_matches(conf, data, cfg.threshold)
         if task == "rigid3d":
             R, t = torch.from_numpy(pair.R).double(), torch.from_numpy(pair.t).double()
@@ -119,15 +122,21 @@ def _views(task: str, modules: dict, cfg: Any, pair: Any, batch: dict, seed: int
             s_idx = batch["src_superpoint_index"][0, index[:, 0]]
             true = torch.from_numpy(pair.src + pair.flow).double()[s_idx]
         correct = (true - tgt_c.double()).norm(dim=-1) < r3d.thresholds(task)["ir"]
+        return src_c, tgt_c, index, correct
+
+    def matches(conf: torch.Tensor, data: dict, label: str) -> dict:
+        src_c, tgt_c, _, correct = read(conf, data)
         return {"src": pair.src, "tgt": pair.tgt, "src_match": src_c.numpy(),
                 "tgt_match": tgt_c.numpy(), "correct": correct.numpy(), "title": label}  # fmt: skip
 
     steps = []
     for k, estimate in enumerate(sample.trajectory):
-        src_c, _, index = r3d.read_matches(estimate, batch, cfg.threshold)
+        _, _, index, correct = read(estimate, batch)
         hits = int(gt[index[:, 0].numpy(), index[:, 1].numpy()].sum()) if len(index) else 0
+        ir = float(correct.double().mean()) if len(index) else 0.0
         steps.append({"step": k + 1, "t": int(sample.timesteps[k]), "matches": len(index),
-                      "gt_matches_found": hits, "gt_matches": int(gt.sum())})  # fmt: skip
+                      "gt_matches_found": hits, "gt_matches": int(gt.sum()),
+                      "inlier_ratio": ir})  # fmt: skip
     labels = r3d.row_labels(task, cfg)
     return {
         "panels": [
@@ -137,7 +146,11 @@ def _views(task: str, modules: dict, cfg: Any, pair: Any, batch: dict, seed: int
         "matrices": [own["conf_matrix_pred"][0].numpy()]
         + [m[0].numpy() for m in sample.trajectory],
         "titles": ["host (joint) matrix"]
-        + [f"step {k + 1} (t={int(t)})" for k, t in enumerate(sample.timesteps)],
+        + [
+            f"step {s['step']} (t={s['t']})\nGT hits {s['gt_matches_found']}/{s['gt_matches']}, "
+            f"IR {s['inlier_ratio']:.2f}"
+            for s in steps
+        ],
         "gt": gt,
         "steps": steps,
     }
@@ -191,7 +204,7 @@ def main(args: argparse.Namespace) -> int:
             print(r3d.format_table(result, rows=rows, title=f"demo, {task} (example pairs)"))
             print("sampling trajectory on the first pair: " + ", ".join(
                 f"step {s['step']}: {s['gt_matches_found']}/{s['gt_matches']} GT matches "
-                f"({s['matches']} read out)" for s in views["steps"]
+                f"({s['matches']} read out, IR {s['inlier_ratio']:.2f})" for s in views["steps"]
             ))  # fmt: skip
             print()
             report["tasks"][task] = result

@@ -91,7 +91,7 @@ from .eloftr_host import (
     spvs_coarse,
     train_host,
 )
-from .reporting import Progress, jsonable
+from .reporting import Progress, jsonable, paired_bootstrap
 
 __all__ = [
     "CI_METRICS",
@@ -345,48 +345,6 @@ def _statistic(metric: str) -> Callable[[np.ndarray], np.ndarray]:
         tau = float(metric[4:])
         return lambda v: auc_rows(v, tau)
     return lambda v: np.asarray(v, dtype=np.float64).mean(1)
-
-
-def paired_bootstrap(
-    a: np.ndarray,
-    b: np.ndarray,
-    statistic: Callable[[np.ndarray], np.ndarray],
-    resamples: int = 1000,
-    seed: int = 0,
-    level: float = 0.95,
-) -> Dict[str, float]:
-    """Paired bootstrap of ``statistic(a) - statistic(b)`` over pairs, averaged over seeds.
-
-    Args:
-        a, b: (S, P) per-pair values of two rows on the same P pairs for S seeds (or (P,)).
-        statistic: (R, P) -> (R,), e.g. :func:`auc_rows` at a threshold, or a row mean.
-        resamples: bootstrap resamples (the same pair indices for both rows and every seed).
-        seed: the resampling seed (a private NumPy generator).
-        level: the interval's coverage.
-
-    Returns:
-        ``{"delta": point estimate (mean over seeds of the full-sample difference), "lo", "hi"
-        (percentile interval), "p_le_0": share of resamples with a difference <= 0}``.
-    """
-    a = np.atleast_2d(np.asarray(a, dtype=np.float64))
-    b = np.atleast_2d(np.asarray(b, dtype=np.float64))
-    if a.shape != b.shape:
-        raise ValueError(f"a, b: expected the same (S, P) shape, got {a.shape} and {b.shape}")
-    if not 0 < level < 1 or resamples < 1:
-        raise ValueError(f"level in (0, 1) and resamples >= 1 expected, got {level}, {resamples}")
-    S, P = a.shape
-    delta = float(np.mean(statistic(a) - statistic(b)))
-    if P == 0:
-        return {"delta": delta, "lo": delta, "hi": delta, "p_le_0": float(delta <= 0)}
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, P, size=(resamples, P))
-    diffs = np.zeros(resamples)
-    for s in range(S):
-        diffs += statistic(a[s][idx]) - statistic(b[s][idx])
-    diffs /= S
-    alpha = (1.0 - level) / 2
-    lo, hi = np.quantile(diffs, [alpha, 1.0 - alpha])
-    return {"delta": delta, "lo": float(lo), "hi": float(hi), "p_le_0": float((diffs <= 0).mean())}
 
 
 # ----- models -------------------------------------------------------------------------------------

@@ -16,6 +16,9 @@ Diff-Reg(backbone)     the same host (same initial weights, same batches) traine
 Diff-Reg(steps=1)      that host with the head sampling from noise, 1 step (eval mode
                        "replace": the refined matrix is what the host returns)
 Diff-Reg(steps=k)      the same with k steps
+Diff-Reg(best of K)    K = 4, 8 chains of k steps sampled at once
+                       (``sample_kwargs={"num_samples": K}``); the head's scorer
+                       (rigid: RANSAC inliers; non-rigid: local isometry) keeps one
 Diff-Reg(warm ...)     the head warm-started from the host's own matrix noised to t
                        (``sample_kwargs={"init": "prior", "start_t": t}``), a few steps
 classical baseline     rigid: FPFH + RANSAC + ICP (Open3D); non-rigid: CPD (pycpd)
@@ -53,8 +56,13 @@ also the cost of one training step of each, timed in alternation (``step_seconds
 a shared CPU are noisy: compare ratios within one run. The classical baseline has nothing to
 train and runs once (with the first seed).
 
-``diffreg bench rigid3d|nonrigid3d [--quick] [--seeds 0 1] [--out DIR]`` runs it from the
-command line and writes ``registration3d_<task>[_quick].json`` and ``.png``.
+The ``ordering`` section of the result compares adjacent rows of host -> backbone -> steps=1
+-> steps=k -> best of 4 -> best of 8 on the main metric (RR, NFMR) with a paired bootstrap over
+the test pairs (95 % interval; :func:`ordering`).
+
+``diffreg bench rigid3d|nonrigid3d [--quick] [--seeds 0 1] [--iterations N] [--test-pairs N]
+[--out DIR]`` runs it from the command line and writes ``registration3d_<task>[_quick].json``
+and ``.png``.
 """
 
 from __future__ import annotations
@@ -78,10 +86,11 @@ from ..geometry import extract_matches, weighted_procrustes
 from ..wrap import unwrap, wrap
 from . import data3d
 from .lepard_host import LepardHost, LepardHostLoss, make_lepard_batch
-from .reporting import Progress, jsonable
+from .reporting import Progress, jsonable, paired_bootstrap
 from .training import warmup_cosine
 
 __all__ = [
+    "ORDERING",
     "ROWS",
     "TASKS",
     "Registration3DConfig",
@@ -108,7 +117,13 @@ TASKS: Dict[str, Tuple[Tuple[str, str], ...]] = {
 }
 
 #: Row keys in table order (labels depend on the config, see :func:`row_labels`).
-ROWS = ("host", "backbone", "steps1", "stepsk", "warm", "baseline")
+ROWS = ("host", "backbone", "steps1", "stepsk", "best4", "best8", "warm", "baseline")
+
+#: The paper's ordering, extended by multi-hypothesis sampling: adjacent rows are compared.
+ORDERING = ("host", "backbone", "steps1", "stepsk", "best4", "best8")
+
+#: K of the best-of-K rows (``sample(..., num_samples=K)`` at ``steps`` steps).
+BEST_OF = {"best4": 4, "best8": 8}
 
 # 4DMatch's thresholds are in metres at a 0.024 m coarse ground-truth radius; ours is 0.06.
 _NONRIGID_SCALE = 2.5
@@ -125,6 +140,7 @@ class Registration3DConfig(Config):
     clipping at 1; the same for host alone and joint training.
     d_model, n_heads, host_layers, knn, voxel_size: the host (and the head's width).
     head_layers: attention layers of the head. match_radius: coarse ground-truth radius.
+    head_self_condition: the head's ``self_condition`` share (0 = off, the heads' default).
     steps: k of the Diff-Reg(steps=k) row. warm_start_t, warm_steps: the warm-start row.
     threshold: read-out threshold of every learned row (mutual maxima strictly above it).
     ransac_iterations, ransac_tau: the rigid pose solver (3-point hypotheses, inlier distance).
@@ -137,7 +153,7 @@ class Registration3DConfig(Config):
     points: int = 1024
     superpoints: int = 128
     train_pairs: int = 1024
-    test_pairs: int = 40
+    test_pairs: int = 100
     train_overlap: Tuple[float, float] = (0.1, 1.0)
     iterations: int = 600
     batch_size: int = 8
@@ -147,10 +163,11 @@ class Registration3DConfig(Config):
     n_heads: int = 4
     host_layers: int = 4
     head_layers: int = 4
+    head_self_condition: float = 0.0
     knn: int = 16
     voxel_size: float = 0.08
     match_radius: float = 0.06
-    steps: int = 10
+    steps: int = 4
     warm_start_t: int = 300
     warm_steps: int = 3
     threshold: float = 0.1
@@ -233,6 +250,7 @@ def row_labels(task: str, cfg: Registration3DConfig) -> Dict[str, str]:
         "backbone": "Diff-Reg(backbone)",
         "steps1": "Diff-Reg(steps=1)",
         "stepsk": f"Diff-Reg(steps={cfg.steps})",
+        **{row: f"Diff-Reg(best of {k}, {cfg.steps} steps)" for row, k in BEST_OF.items()},
         "warm": f"Diff-Reg(warm t={cfg.warm_start_t}, {cfg.warm_steps} steps)",
         "baseline": "FPFH+RANSAC+ICP" if task == "rigid3d" else "CPD (non-rigid)",
     }
@@ -321,6 +339,7 @@ def build_head(task: str, cfg: Registration3DConfig, seed: int) -> MatchingMatri
         return create_denoiser(
             name, feat_dim=cfg.d_model, d_model=cfg.d_model, n_heads=cfg.n_heads,
             n_layers=cfg.head_layers, voxel_size=cfg.voxel_size,
+            self_condition=cfg.head_self_condition,
         )  # fmt: skip
 
 
@@ -762,6 +781,7 @@ def head_rows(cfg: Registration3DConfig) -> Dict[str, Tuple[int, Dict[str, Any]]
     return {
         "steps1": (1, {}),
         "stepsk": (cfg.steps, {}),
+        **{row: (cfg.steps, {"num_samples": k}) for row, k in BEST_OF.items()},
         "warm": (cfg.warm_steps, {"init": "prior", "start_t": cfg.warm_start_t}),
     }
 
@@ -959,25 +979,40 @@ def _run(
     return result
 
 
-def ordering(result: Dict[str, Any]) -> Dict[str, Any]:
-    """The paper's order host < backbone < steps=1 < steps=k on the main metric, per set.
+def per_pair_main(task: str, pairs: Sequence[Dict[str, Any]]) -> List[float]:
+    """The main metric of each pair: rigid 1.0 when registered (RMSE < RR threshold), else
+    0.0 (their mean is RR); non-rigid the pair's NFMR (their mean is NFMR)."""
+    if task == "rigid3d":
+        limit = thresholds(task)["rr"]
+        return [float(p["rmse"] < limit) for p in pairs]
+    return [float(p["nfmr"]) for p in pairs]
 
-    A step "holds" when the mean rises, and is "resolved" when the rise exceeds the sum of the
-    two spreads (with one seed nothing is resolved).
+
+def ordering(result: Dict[str, Any], resamples: int = 1000) -> Dict[str, Any]:
+    """Each adjacent step of :data:`ORDERING` on the main metric, per set, with a CI.
+
+    The paper's order host < backbone < steps=1 < steps=k, extended by best of 4 < best of 8.
+    For each step, a paired bootstrap over the test pairs (the per-pair values averaged over
+    seeds, the same resampled pairs for both rows, :func:`paired_bootstrap`) gives the
+    difference and its 95 % interval. A step "holds" when the difference is >= 0, is
+    "resolved" when the interval lies above 0 and "falls" when it lies below 0.
     """
-    main = metric_columns(result["task"])[0]
-    chain = ("host", "backbone", "steps1", "stepsk")
+    task = result["task"]
+    main = metric_columns(task)[0]
     checks = {}
     for name, block in result["sets"].items():
         rows = block["rows"]
+        chain = [r for r in ORDERING if r in rows and rows[r]["per_pair"]]
         steps = []
         for a, b in zip(chain, chain[1:]):
-            ma, mb = rows[a]["mean"][main], rows[b]["mean"][main]
-            sa, sb = rows[a]["spread"][main] or 0.0, rows[b]["spread"][main] or 0.0
-            resolved = len(result["seeds"]) > 1 and (mb - ma) > (sa + sb)
-            steps.append({"from": a, "to": b, "delta": mb - ma, "holds": mb > ma,
-                          "resolved": bool(resolved)})  # fmt: skip
-        checks[name] = {"metric": main, "steps": steps}
+            va = np.array([per_pair_main(task, p) for p in rows[a]["per_pair"]])
+            vb = np.array([per_pair_main(task, p) for p in rows[b]["per_pair"]])
+            ci = paired_bootstrap(vb, va, lambda v: v.mean(1), resamples, seed=0)
+            steps.append({
+                "from": a, "to": b, "delta": ci["delta"], "lo": ci["lo"], "hi": ci["hi"],
+                "holds": ci["delta"] >= 0, "resolved": ci["lo"] > 0, "falls": ci["hi"] < 0,
+            })  # fmt: skip
+        checks[name] = {"metric": main, "steps": steps, "pairs": block["pairs"]}
     return checks
 
 
@@ -1027,12 +1062,13 @@ def format_table(
                                    for k, (x, w) in enumerate(zip(row, widths))))  # fmt: skip
         order = result.get("ordering", {}).get(name)
         if order:
-            marks = ", ".join(
-                f"{s['from']}->{s['to']} {s['delta']:+.3f}"
-                + (" (resolved)" if s["resolved"] else "" if s["holds"] else " (falls)")
-                for s in order["steps"]
-            )
-            lines.append(f"paper's order on {order['metric']}: {marks}")
+            lines.append(f"order on {order['metric']} (paired bootstrap 95 % CI over the pairs):")
+            for s in order["steps"]:
+                mark = "resolved" if s["resolved"] else "falls" if s["falls"] else "within CI"
+                lines.append(
+                    f"  {s['from']} -> {s['to']}: {s['delta']:+.3f} "
+                    f"[{s['lo']:+.3f}, {s['hi']:+.3f}] ({mark})"
+                )
     if result.get("training"):
         lines.append("")
         lines.append("training wall clock (s), host alone vs joint: " + ", ".join(
@@ -1070,9 +1106,13 @@ def write_outputs(
 
 def main(args: Any) -> int:
     """``diffreg bench rigid3d|nonrigid3d`` (options parsed by the CLI)."""
+    overrides = {
+        key: value for key in ("iterations", "test_pairs")
+        if (value := getattr(args, key, None)) is not None
+    }  # fmt: skip
     run(args.task, quick=args.quick, seeds=args.seeds, out=args.out,
         progress=not getattr(args, "no_progress", False),
-        save_models=getattr(args, "save_models", None))  # fmt: skip
+        save_models=getattr(args, "save_models", None), **overrides)  # fmt: skip
     return 0
 
 
