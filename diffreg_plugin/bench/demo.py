@@ -191,7 +191,7 @@ def main(args: argparse.Namespace) -> int:
                     "overlap_mean": float(np.mean([p.overlap for p in pairs])),
                     "rows": {
                         row: {"label": result["labels"][row], **r3d._summary(
-                            [r3d._aggregate(task, per_pair[row])]), "per_pair": per_pair[row]}
+                            [r3d._aggregate(task, per_pair[row])]), "per_pair": [per_pair[row]]}
                         for row in rows
                     },
                 }  # fmt: skip
