@@ -308,3 +308,28 @@ def test_rigid3d_best_of_k_uses_the_voxel_size_radius():
     cond = make_cond(M=6, N=5, positions=True)
     out = head.sample(cond, 2, num_samples=4)
     assert out.scores.shape == (2, 4) and (out.scores <= 5).all()
+
+
+# ----- the measured property (slow: trains a head) -----------------------------------------------
+@pytest.mark.slow
+def test_more_steps_help_on_the_permutation_problem():
+    """The generic head on the synthetic permutation problem: with the default chain (hard
+    estimates, fresh noise) 4 and 10 steps beat 1 step; with soft DDIM updates they do not
+    (measured 0.770 / 0.786 / 0.789 against 0.770 / 0.761 / 0.758 over two seeds)."""
+    from diffreg_plugin.bench import permutation as P
+
+    torch.manual_seed(0)
+    problem = P.PermutationProblem()
+    head = create_denoiser("generic", feat_dim=problem.feat_dim, d_model=64, n_layers=4)
+    P.train(head, problem, steps=600, batch=16, generator=torch.Generator().manual_seed(0))
+    cond, target = P.make_batch(problem, 512, torch.Generator().manual_seed(100))
+    head.eval()
+
+    def accuracy(steps, **chain):
+        out = head.sample(cond, steps, generator=torch.Generator().manual_seed(7), **chain)
+        return P.row_accuracy(out.matrix, target)
+
+    one, four, ten = accuracy(1), accuracy(4), accuracy(10)
+    assert four > one + 0.005 and ten > one + 0.005
+    soft = dict(x0_update="soft", renoise="ddim")
+    assert accuracy(4, **soft) < four and accuracy(10, **soft) < ten
