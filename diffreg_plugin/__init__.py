@@ -25,7 +25,7 @@ from .geometry import (
     mutual_max_mask,
     weighted_procrustes,
 )
-from .losses import focal_loss, nll_loss
+from .losses import focal_loss, matchability_loss, nll_loss
 from .projections import dual_softmax, sinkhorn, softmax
 from .registry import (
     ADAPTERS,
@@ -80,6 +80,7 @@ __all__ = [
     "get_state",
     "is_wrapped",
     "list_plugins",
+    "matchability_loss",
     "metrics",
     "mutual_max_mask",
     "nll_loss",

@@ -26,6 +26,7 @@ from ._checks import check_finite, check_mask, check_same_device, check_tensor, 
 from .config import Config
 from .diffusion import RENOISE, X0_UPDATES, DDIMSampler, NoiseSchedule, q_sample, sample_noise
 from .geometry import mutual_max_mask
+from .losses import matchability_loss
 from .registry import DENOISERS, LOSSES, PROJECTIONS, SCORERS
 
 # True while sample() runs its own loop (its x_t needs no finiteness read per step).
@@ -192,6 +193,8 @@ class DenoiserConfig(Config):
     renoise: how the next sample is formed from the (soft or hard) estimate: "ddim" (DDIM /
         DDPM with the implied noise) or "fresh" (``q_sample`` of the estimate at the next
         timestep with fresh noise of the configured model, as in training).
+    matchability_weight: weight of :func:`~diffreg_plugin.losses.matchability_loss` (each
+        row's / column's mass against "has a match") added to the loss; 0 = off.
     self_condition: share of training items whose noisy input is built from the head's own
         hard estimate (a first pass without gradient at a noisier timestep) instead of the
         ground truth; the target stays the ground truth. 0 = off.
@@ -224,6 +227,7 @@ class DenoiserConfig(Config):
     x0_threshold: float = 0.1
     renoise: str = "fresh"
     self_condition: float = 0.0
+    matchability_weight: float = 0.0
     scorer: str = "confidence"
     scorer_options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
@@ -238,6 +242,9 @@ class DenoiserConfig(Config):
         _check_choice("renoise", self.renoise, RENOISE)
         _check_unit("x0_threshold", self.x0_threshold, closed=False)
         _check_unit("self_condition", self.self_condition, closed=True)
+        w = self.matchability_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0 <= w < float("inf"):
+            raise ValueError(f"matchability_weight: expected a finite number >= 0, got {w!r}")
 
 
 class MatchingMatrixDenoiser(nn.Module, abc.ABC):
@@ -411,6 +418,10 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         ).x_t  # fmt: skip
         out = self(x_t, t, cond)
         loss = self._loss_fn(out.matrix, x0, cond.mask0, cond.mask1, **self._loss_kwargs())
+        if self.config.matchability_weight > 0:
+            loss = loss + self.config.matchability_weight * matchability_loss(
+                out.matrix, x0, cond.mask0, cond.mask1
+            )
         if self.dustbin is not None and self.config.projection != "sinkhorn":
             loss = loss + 0.0 * self.dustbin  # keep every parameter in the graph
         return LossOutput(loss, out.matrix, t)

@@ -110,3 +110,36 @@ def nll_loss(
     """
     p, pos, _ = _prepare(pred, target, mask0, mask1)
     return _masked_mean(-p.clamp(eps, 1.0).log(), pos)
+
+
+def matchability_loss(
+    pred: Tensor,
+    target: Tensor,
+    mask0: Optional[Tensor] = None,
+    mask1: Optional[Tensor] = None,
+    eps: float = 1e-6,
+) -> Tensor:
+    """Binary cross-entropy of each row's and column's mass against "has a match".
+
+    A projection with a dustbin (Sinkhorn) or a dual softmax leaves ``1 - mass`` for "no
+    match"; the entry-wise losses barely penalise a row that spreads its mass thinly over
+    wrong columns, so without this term the head rarely uses the dustbin and matches every row.
+    The mass of a valid row ``sum_j pred_ij`` is pushed to 1 when the row has a ground-truth
+    match and to 0 when it has none (columns alike); the two sides' means are averaged.
+
+    Args: as the registered losses (``pred`` (B, M, N) probabilities, ``target`` 0/1).
+
+    Returns:
+        scalar, connected to ``pred`` (0 when no row and no column is valid).
+    """
+    p, pos, _ = _prepare(pred, target, mask0, mask1)
+    B, M, N = p.shape
+    mask0 = check_mask("mask0", mask0, B, M, p.device)
+    mask1 = check_mask("mask1", mask1, B, N, p.device)
+    terms = []
+    for dim, mask in ((2, mask0), (1, mask1)):
+        mass = p.sum(dim).clamp(eps, 1.0 - eps)
+        matched = pos.any(dim).to(p.dtype)
+        bce = -(matched * mass.log() + (1.0 - matched) * (1.0 - mass).log())
+        terms.append(_masked_mean(bce, mask))
+    return 0.5 * (terms[0] + terms[1])

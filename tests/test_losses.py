@@ -167,3 +167,45 @@ def test_bad_inputs_name_the_argument(fn):
         fn(pred, target, torch.ones(1, 3, dtype=torch.bool))
     with pytest.raises(ValueError, match="mask1"):
         fn(pred, target, None, torch.ones(1, 3))
+
+
+def test_matchability_loss_rewards_mass_only_on_matched_rows_and_columns():
+    from diffreg_plugin.losses import matchability_loss
+
+    target = torch.zeros(1, 3, 3)
+    target[0, 0, 0] = 1.0  # row 0 / column 0 matched, the others not
+    right = torch.zeros(1, 3, 3)
+    right[0, 0, 0] = 0.95
+    spread = torch.full((1, 3, 3), 0.3, requires_grad=True)  # every row "matched" a bit
+    assert matchability_loss(right, target) < 0.1 < matchability_loss(spread, target)
+    matchability_loss(spread, target).backward()
+    assert spread.grad[0, 1].sum() > 0  # unmatched row 1: lower its mass
+    # invalid rows and columns do not count: mass there changes nothing
+    mask0 = torch.tensor([[True, True, False]])
+    mask1 = torch.tensor([[True, True, False]])
+    wrong = right.clone()
+    wrong[0, 2, 2] = 0.9
+    assert matchability_loss(wrong, target) > matchability_loss(right, target)
+    assert matchability_loss(wrong, target, mask0, mask1) == matchability_loss(
+        right, target, mask0, mask1
+    )
+    with pytest.raises(ValueError, match="target"):
+        matchability_loss(right, torch.full((1, 3, 3), 0.5))
+
+
+def test_matchability_weight_adds_the_term_to_the_training_loss():
+    from diffreg_plugin.api import MatchingCondition, create_denoiser
+
+    cond = MatchingCondition(torch.randn(1, 4, 8), torch.randn(1, 5, 8))
+    target = torch.zeros(1, 4, 5)
+    target[0, 0, 1] = 1.0
+    losses = []
+    for weight in (0.0, 1.0):
+        torch.manual_seed(0)
+        head = create_denoiser("generic", feat_dim=8, d_model=16, n_layers=2, n_heads=2,
+                               dustbin=True, matchability_weight=weight)  # fmt: skip
+        g = torch.Generator().manual_seed(1)
+        losses.append(float(head.training_loss(cond, target, generator=g).loss.detach()))
+    assert losses[1] > losses[0]
+    with pytest.raises(ValueError, match="matchability_weight"):
+        create_denoiser("generic", matchability_weight=-1.0)

@@ -141,6 +141,7 @@ class Registration3DConfig(Config):
     d_model, n_heads, host_layers, knn, voxel_size: the host (and the head's width).
     head_layers: attention layers of the head. match_radius: coarse ground-truth radius.
     head_self_condition: the head's ``self_condition`` share (0 = off, the heads' default).
+    head_matchability: the head's ``matchability_weight`` (0 = off).
     steps: k of the Diff-Reg(steps=k) row. warm_start_t, warm_steps: the warm-start row.
     threshold: read-out threshold of every learned row (mutual maxima strictly above it).
     ransac_iterations, ransac_tau: the rigid pose solver (3-point hypotheses, inlier distance).
@@ -164,6 +165,7 @@ class Registration3DConfig(Config):
     host_layers: int = 4
     head_layers: int = 4
     head_self_condition: float = 0.0
+    head_matchability: float = 0.0
     knn: int = 16
     voxel_size: float = 0.08
     match_radius: float = 0.06
@@ -339,7 +341,7 @@ def build_head(task: str, cfg: Registration3DConfig, seed: int) -> MatchingMatri
         return create_denoiser(
             name, feat_dim=cfg.d_model, d_model=cfg.d_model, n_heads=cfg.n_heads,
             n_layers=cfg.head_layers, voxel_size=cfg.voxel_size,
-            self_condition=cfg.head_self_condition,
+            self_condition=cfg.head_self_condition, matchability_weight=cfg.head_matchability,
         )  # fmt: skip
 
 
