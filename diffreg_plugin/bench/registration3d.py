@@ -140,8 +140,8 @@ class Registration3DConfig(Config):
     clipping at 1; the same for host alone and joint training.
     d_model, n_heads, host_layers, knn, voxel_size: the host (and the head's width).
     head_layers: attention layers of the head. match_radius: coarse ground-truth radius.
-    head_self_condition: the head's ``self_condition`` share (0 = off, the heads' default).
-    head_matchability: the head's ``matchability_weight`` (0 = off).
+    head_self_condition, head_matchability: the head's ``self_condition`` and
+    ``matchability_weight``; None = the head's default.
     steps: k of the Diff-Reg(steps=k) row. warm_start_t, warm_steps: the warm-start row.
     threshold: read-out threshold of every learned row (mutual maxima strictly above it).
     ransac_iterations, ransac_tau: the rigid pose solver (3-point hypotheses, inlier distance).
@@ -164,8 +164,8 @@ class Registration3DConfig(Config):
     n_heads: int = 4
     host_layers: int = 4
     head_layers: int = 4
-    head_self_condition: float = 0.0
-    head_matchability: float = 0.0
+    head_self_condition: Optional[float] = None
+    head_matchability: Optional[float] = None
     knn: int = 16
     voxel_size: float = 0.08
     match_radius: float = 0.06
@@ -336,12 +336,18 @@ def build_host(cfg: Registration3DConfig, seed: int) -> LepardHost:
 def build_head(task: str, cfg: Registration3DConfig, seed: int) -> MatchingMatrixDenoiser:
     """The diffusion head (``rigid3d`` or ``deformable3d``), initial weights from ``seed``."""
     name = "rigid3d" if task == "rigid3d" else "deformable3d"
+    options = {
+        key: value
+        for key, value in (("self_condition", cfg.head_self_condition),
+                           ("matchability_weight", cfg.head_matchability))
+        if value is not None
+    }  # fmt: skip
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed + 7919)  # not the host's stream
         return create_denoiser(
             name, feat_dim=cfg.d_model, d_model=cfg.d_model, n_heads=cfg.n_heads,
             n_layers=cfg.head_layers, voxel_size=cfg.voxel_size,
-            self_condition=cfg.head_self_condition, matchability_weight=cfg.head_matchability,
+            **options,
         )  # fmt: skip
 
 

@@ -40,6 +40,9 @@ class Rigid3DConfig(GenericConfig):
         it, and it reads "unmatched" on soft estimates.
     scorer: ``rigid_inliers`` (rigid3d) / ``isometry`` (deformable3d) pick the best of
         ``num_samples`` chains; their ``radius`` defaults to ``voxel_size``.
+    matchability_weight: 0.25: without it the head kept about 90 % of every row's mass on
+        real columns at any overlap and matched nearly every row (measured on the rigid
+        benchmark: IR 0.35 -> 0.44 on 3DMatch-like pairs, 0.06 -> 0.14 on 3DLoMatch-like).
 
     Defaults: d_model 96 (divisible by 6 for the 3 rotary axes and by 4 heads with an even head
     width), 6 layers (the official denoiser: self/cross x 3), rigid noise, Sinkhorn with 10
@@ -60,6 +63,7 @@ class Rigid3DConfig(GenericConfig):
     rotary_logits: bool = False
     mass_channel: bool = False
     scorer: str = "rigid_inliers"
+    matchability_weight: float = 0.25
 
     def __post_init__(self) -> None:
         super().__post_init__()
