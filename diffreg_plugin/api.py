@@ -614,7 +614,7 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
                 x0 = harden(estimate) if hard else estimate
                 if fresh:
                     t_prev = sampler.prev_timesteps[index : index + 1].to(device).expand(B)
-                    x = None
+                    x = None  # drop the old sample before q_sample allocates the new one
                     x = q_sample(
                         x0, t_prev.clamp(min=0), cfg.noise, schedule=self.schedule,
                         generator=generator, in_place=True, **noise_kwargs,
