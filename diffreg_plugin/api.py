@@ -630,6 +630,30 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         check_finite(f"sample: the estimate of the {cfg.projection!r} projection", estimate)
         return estimate, trajectory
 
+    def example_condition(
+        self, batch: int = 2, *, generator: Optional[torch.Generator] = None
+    ) -> MatchingCondition:
+        """A small random condition this head accepts, for smoke tests and contract tests.
+
+        Features of the head's widths (16 where any width goes) on the device and dtype of its
+        parameters, 6 rows and 5 columns, the last row of the last item padded. Heads that need
+        positions or extras override it (their own small valid sizes).
+        """
+        g = generator if generator is not None else torch.Generator().manual_seed(0)
+        weight = next((p for p in self.parameters() if p.is_floating_point()), None)
+        device = weight.device if weight is not None else torch.device("cpu")
+        dtype = weight.dtype if weight is not None else torch.float32
+        M, N = 6, 5
+        c0, c1 = (16 if c is None else c for c in self.feature_dims)
+        mask0 = torch.ones(batch, M, dtype=torch.bool)
+        if batch > 1:
+            mask0[-1, -1] = False
+        return MatchingCondition(
+            torch.randn(batch, M, c0, generator=g, dtype=dtype).to(device),
+            torch.randn(batch, N, c1, generator=g, dtype=dtype).to(device),
+            mask0.to(device),
+        )
+
     def repeat_condition(self, cond: MatchingCondition, k: int) -> MatchingCondition:
         """``cond`` with each item repeated ``k`` times (the chains of ``num_samples=k``).
 

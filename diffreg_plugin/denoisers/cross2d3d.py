@@ -22,6 +22,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Optional
 
+import torch
+
 from ..api import MatchingCondition
 from ..embeddings2d3d import image_size, intrinsics
 from ..registry import DENOISERS
@@ -104,3 +106,25 @@ class Cross2D3DDenoiser(GenericDenoiser):
             if "image_size" in extras:
                 extras["image_size"] = image_size(cond, K).flip(-1)
         return dataclasses.replace(cond, extras=extras).repeat_items(k)
+
+    def example_condition(
+        self, batch: int = 2, *, generator: Optional[torch.Generator] = None
+    ) -> MatchingCondition:
+        """6 points 1-3 m in front of an 80 x 60 px camera (identity pose), seen at 5 of 5
+        superpixels with their depths; ``K``, ``depth1`` and ``image_size`` in the extras."""
+        g = generator if generator is not None else torch.Generator().manual_seed(0)
+        cond = super().example_condition(batch, generator=g)
+        B, M, N = cond.shape
+        dtype, device = cond.dtype, cond.device
+        K = torch.tensor([[100.0, 0.0, 40.0], [0.0, 100.0, 30.0], [0.0, 0.0, 1.0]], dtype=dtype)
+        pixels = torch.rand(B, max(M, N), 2, generator=g, dtype=dtype) * torch.tensor(
+            [80.0, 60.0], dtype=dtype
+        )
+        depth = 1.0 + 2.0 * torch.rand(B, max(M, N), generator=g, dtype=dtype)
+        points = torch.cat([(pixels - K[:2, 2]) / 100.0 * depth[..., None], depth[..., None]], -1)
+        return dataclasses.replace(
+            cond,
+            pos0=points[:, :M].to(device),
+            pos1=pixels[:, :N].to(device),
+            extras={"K": K.to(device), "depth1": depth[:, :N].to(device), "image_size": (60, 80)},
+        )

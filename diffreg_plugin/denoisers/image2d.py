@@ -185,6 +185,22 @@ class Image2DDenoiser(MatchingMatrixDenoiser):
         super().check_condition(cond)
         grid_sizes(cond)
 
+    def example_condition(
+        self, batch: int = 2, *, generator: Optional[torch.Generator] = None
+    ) -> MatchingCondition:
+        """Features on a 4 x 4 and a 4 x 5 coarse grid (``extras["hw0_c"]`` / ``["hw1_c"]``)."""
+        g = generator if generator is not None else torch.Generator().manual_seed(0)
+        weight = next(self.parameters())
+        (h0, w0), (h1, w1) = (4, 4), (4, 5)
+        c0, c1 = self.feature_dims
+
+        def feats(length: int, width: int) -> Tensor:
+            return torch.randn(batch, length, width, generator=g, dtype=weight.dtype).to(weight)
+
+        return MatchingCondition(
+            feats(h0 * w0, c0), feats(h1 * w1, c1), extras={"hw0_c": (h0, w0), "hw1_c": (h1, w1)}
+        )
+
     def prepare(self, cond: MatchingCondition) -> MatchingCondition:
         """``cond`` with the feature tokens (standardised, projected) cached for sampling."""
         if torch.is_grad_enabled():

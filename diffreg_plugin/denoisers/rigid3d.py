@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Optional
 
+import torch
 from torch import Tensor
 
 from ..api import MatchingCondition, Tokens
@@ -104,6 +106,19 @@ class Rigid3DDenoiser(GenericDenoiser):
 
     def embedding_defaults(self) -> dict:
         return {"voxel_size": self.config.voxel_size, "mass_embedding": self.config.mass_channel}
+
+    def example_condition(
+        self, batch: int = 2, *, generator: Optional[torch.Generator] = None
+    ) -> MatchingCondition:
+        """The base example plus superpoint positions (B, L, 3) spread over a few voxels."""
+        g = generator if generator is not None else torch.Generator().manual_seed(0)
+        cond = super().example_condition(batch, generator=g)
+        (B, M, N), scale = cond.shape, 4 * self.config.voxel_size
+
+        def points(length: int) -> Tensor:
+            return (torch.randn(B, length, 3, generator=g) * scale).to(cond.feats0)
+
+        return dataclasses.replace(cond, pos0=points(M), pos1=points(N))
 
     def scorer_defaults(self) -> dict:
         if self.config.scorer in ("rigid_inliers", "isometry"):
