@@ -442,7 +442,7 @@ class ELoFTRAdapter(_CoarseMatchingAdapter):
         data["loss"] = data["loss"] + weight * diffusion_loss
         scalars = data.get("loss_scalars")
         if isinstance(scalars, MutableMapping):
-            scalars["loss_diffreg"] = diffusion_loss.detach().clone().cpu()
+            scalars[self.loss_key] = diffusion_loss.detach().clone().cpu()
             if "loss" in scalars:  # the logged total follows the loss that is optimised
                 scalars["loss"] = data["loss"].detach().clone().cpu()
         return None

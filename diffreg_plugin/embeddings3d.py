@@ -27,6 +27,7 @@ from typing import NamedTuple, Optional
 import torch
 from torch import Tensor, nn
 
+from ._numerics import compute_dtype
 from .api import MatchingCondition, Tokens
 from .geometry import apply_transform, weighted_procrustes
 from .positional import rotary_3d
@@ -81,14 +82,6 @@ def _check_positions(name: str, cond: MatchingCondition) -> tuple[Tensor, Tensor
         if pos.shape[-1] != 3:
             raise ValueError(f"{name}: cond.{side} must be (B, L, 3), got {tuple(pos.shape)}")
     return cond.pos0, cond.pos1
-
-
-def _compute_dtype(*tensors: Tensor) -> torch.dtype:
-    """The promoted dtype of ``tensors``, at least float32 (SVD and soft targets need it)."""
-    dtype = torch.float32
-    for x in tensors:
-        dtype = torch.promote_types(dtype, x.dtype)
-    return dtype
 
 
 def _check_voxel_size(voxel_size: object) -> float:
@@ -186,7 +179,7 @@ class ProcrustesRotaryEmbedding(_RotaryWarpEmbedding):
     def warp(self, p_t: Tensor, cond: MatchingCondition) -> Warp:
         """The soft-Procrustes warp of ``cond.pos0`` under ``p_t`` (B, M, N); no autograd."""
         pos0, pos1 = _check_positions("procrustes_rotary", cond)
-        cdtype = _compute_dtype(p_t, pos0, pos1)
+        cdtype = compute_dtype(p_t, pos0, pos1)
         p = p_t.to(cdtype).masked_fill(~cond.pair_mask, 0.0)
         x, y = pos0.to(cdtype), pos1.to(cdtype)
         target, mass0 = soft_targets(p, y)
@@ -223,7 +216,7 @@ class FlowRotaryEmbedding(_RotaryWarpEmbedding):
     def warp(self, p_t: Tensor, cond: MatchingCondition) -> Warp:
         """The soft flow of ``cond.pos0`` under ``p_t`` (B, M, N); no autograd."""
         pos0, pos1 = _check_positions("flow_rotary", cond)
-        cdtype = _compute_dtype(p_t, pos0, pos1)
+        cdtype = compute_dtype(p_t, pos0, pos1)
         p = p_t.to(cdtype).masked_fill(~cond.pair_mask, 0.0)
         x, y = pos0.to(cdtype), pos1.to(cdtype)
         target, mass0 = soft_targets(p, y)

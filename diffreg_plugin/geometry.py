@@ -7,14 +7,14 @@ Rigid transforms map side 0 onto side 1: ``tgt ~= src @ R.T + t`` with ``R (B, D
 
 from __future__ import annotations
 
-import contextlib
 import numbers
-from typing import ContextManager, NamedTuple, Optional
+from typing import NamedTuple, Optional
 
 import torch
 from torch import Tensor
 
 from ._checks import check_mask, check_same_device, check_tensor, is_tracing
+from ._numerics import autocast_off
 
 __all__ = [
     "Matches",
@@ -24,14 +24,6 @@ __all__ = [
     "weighted_procrustes",
     "apply_transform",
 ]
-
-
-def _autocast_off(device: torch.device) -> ContextManager:
-    """Disable autocast for ``device``'s type (a no-op context where autocast does not exist)."""
-    try:
-        return torch.autocast(device_type=device.type, enabled=False)
-    except RuntimeError:  # device types without autocast support (e.g. meta)
-        return contextlib.nullcontext()
 
 
 # ----- matches ------------------------------------------------------------------------------------
@@ -215,7 +207,7 @@ def weighted_procrustes(
                 raise ValueError(f"{name}: contains NaN or Inf values")
         raise ValueError("weights: expected finite, non-negative values")
 
-    with _autocast_off(device):
+    with autocast_off(device):
         eye = torch.eye(D, dtype=cdtype, device=device).expand(B, D, D)
         if K == 0:
             return ProcrustesResult(

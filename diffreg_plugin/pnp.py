@@ -16,15 +16,15 @@ only, no value checks, no ``.item()``): degenerate inputs are reported through m
 
 from __future__ import annotations
 
-import contextlib
 import math
 import numbers
-from typing import ContextManager, NamedTuple, Optional
+from typing import NamedTuple, Optional
 
 import torch
 from torch import Tensor
 
 from ._checks import check_mask, check_same_device, check_tensor
+from ._numerics import autocast_off, compute_dtype
 
 __all__ = [
     "LiftedPoints",
@@ -35,23 +35,6 @@ __all__ = [
     "project_points",
     "weighted_pnp",
 ]
-
-
-def _autocast_off(device: torch.device) -> ContextManager:
-    """Disable autocast for ``device``'s type (a no-op context where autocast does not exist)."""
-    try:
-        return torch.autocast(device_type=device.type, enabled=False)
-    except RuntimeError:  # device types without autocast support (e.g. meta)
-        return contextlib.nullcontext()
-
-
-def _compute_dtype(*tensors: Optional[Tensor]) -> torch.dtype:
-    """The promoted floating dtype of ``tensors``, at least float32."""
-    dtype = torch.float32
-    for x in tensors:
-        if x is not None and x.is_floating_point():
-            dtype = torch.promote_types(dtype, x.dtype)
-    return dtype
 
 
 def _check_intrinsics(K: object, batch: Optional[int] = None) -> Tensor:
@@ -107,8 +90,8 @@ def project_points(points: Tensor, R: Tensor, t: Tensor, K: Tensor) -> Projectio
     check_tensor("t", t, ("B", 3), sizes=sizes, floating=True)
     _check_intrinsics(K, sizes["B"])
     check_same_device(points=points, R=R, t=t, K=K)
-    cdtype = _compute_dtype(points, R, t, K)
-    with _autocast_off(points.device):
+    cdtype = compute_dtype(points, R, t, K)
+    with autocast_off(points.device):
         X = points.to(cdtype) @ R.to(cdtype).transpose(1, 2) + t.to(cdtype)[:, None, :]
         return _pinhole(X, K.to(cdtype))
 
@@ -156,8 +139,8 @@ def lift_pixels(pixels: Tensor, depth: Tensor, K: Tensor) -> LiftedPoints:
     check_tensor("depth", depth, ("B", "N"), sizes=sizes, floating=True)
     _check_intrinsics(K, sizes["B"])
     check_same_device(pixels=pixels, depth=depth, K=K)
-    cdtype = _compute_dtype(pixels, depth, K)
-    with _autocast_off(pixels.device):
+    cdtype = compute_dtype(pixels, depth, K)
+    with autocast_off(pixels.device):
         Kc = K.to(cdtype)
         fx, fy = Kc[:, 0, 0], Kc[:, 1, 1]
         k_ok = torch.isfinite(Kc).flatten(1).all(1) & (fx != 0) & (fy != 0)
@@ -321,8 +304,8 @@ def weighted_pnp(
         raise ValueError(f"refine_steps: expected an int >= 0, got {refine_steps}")
     if isinstance(eps, bool) or not isinstance(eps, numbers.Real) or not eps >= 0:
         raise ValueError(f"eps: expected a float >= 0, got {eps!r}")
-    cdtype = _compute_dtype(points3d, pixels, weights, K_intr)
-    with _autocast_off(points3d.device):
+    cdtype = compute_dtype(points3d, pixels, weights, K_intr)
+    with autocast_off(points3d.device):
         return _weighted_pnp(
             points3d.to(cdtype), pixels.to(cdtype),
             None if weights is None else weights.to(cdtype), K_intr.to(cdtype), mask,

@@ -18,31 +18,18 @@ float64 stays float64 (for gradcheck). The result dtype is this compute dtype.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import numbers
-from typing import ContextManager, NamedTuple, Optional, Union
+from typing import NamedTuple, Optional, Union
 
 import torch
 from torch import Tensor
 
 from ._checks import check_finite, check_mask, check_tensor, is_tracing
+from ._numerics import autocast_off, compute_dtype
 from .registry import PROJECTIONS
 
 __all__ = ["sinkhorn", "softmax", "dual_softmax"]
-
-
-def _autocast_off(device: torch.device) -> ContextManager:
-    """Disable autocast for ``device``'s type (a no-op context where autocast does not exist)."""
-    try:
-        return torch.autocast(device_type=device.type, enabled=False)
-    except RuntimeError:  # device types without autocast support (e.g. meta)
-        return contextlib.nullcontext()
-
-
-def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
-    """At least float32: half precision is too coarse for exp/log normalisations."""
-    return torch.promote_types(dtype, torch.float32)
 
 
 def _check_inputs(
@@ -301,8 +288,8 @@ def sinkhorn(
     iters = _check_iters(iters)
     if impl not in SINKHORN_IMPLS:
         raise ValueError(f"impl: expected one of {SINKHORN_IMPLS}, got {impl!r}")
-    cdtype = _compute_dtype(logits.dtype)
-    with _autocast_off(logits.device):
+    cdtype = compute_dtype(logits)
+    with autocast_off(logits.device):
         x = logits.to(cdtype)
         d = None if dustbin is None else _dustbin_tensor(dustbin, x)
         if x.numel() == 0:
@@ -395,7 +382,7 @@ def softmax(
     """
     mask0, mask1 = _check_inputs(logits, mask0, mask1)
     temperature = _check_temperature(temperature)
-    with _autocast_off(logits.device):
+    with autocast_off(logits.device):
         x = _scaled(logits, temperature)
         if x.numel() == 0:
             return x * 0.0
@@ -434,7 +421,7 @@ def dual_softmax(
     """
     mask0, mask1 = _check_inputs(logits, mask0, mask1)
     temperature = _check_temperature(temperature)
-    with _autocast_off(logits.device):
+    with autocast_off(logits.device):
         x = _scaled(logits, temperature)
         if x.numel() == 0:
             return x * 0.0
@@ -478,7 +465,7 @@ def _needs_grad(x: Tensor) -> bool:
 
 def _scaled(logits: Tensor, temperature: float) -> Tensor:
     """``logits / temperature`` in the compute dtype (no pass over the data for T = 1)."""
-    x = logits.to(_compute_dtype(logits.dtype))
+    x = logits.to(compute_dtype(logits))
     return x if temperature == 1.0 else x / temperature
 
 

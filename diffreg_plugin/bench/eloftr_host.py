@@ -318,29 +318,31 @@ class TinyCNN(nn.Module):
         return out
 
 
-def _timm_body(name: str) -> tuple[nn.Module, tuple[int, int, int]]:
-    """A timm ``features_only`` model whose outputs are the stride-2, -4 and -8 maps."""
+def timm_body(
+    name: str, strides: Sequence[int], argument: str = "backbone"
+) -> tuple[nn.Module, tuple[int, ...]]:
+    """A timm ``features_only`` CNN (``pretrained=False``, one input channel) whose outputs
+    are the maps of ``strides`` (e.g. (2, 4, 8)), and their channel counts.
+
+    Raises a ValueError naming ``argument`` for an unknown model or missing strides.
+    """
     import timm  # a core dependency, imported here to keep module import light
 
     try:
-        model = timm.create_model(
-            name, features_only=True, pretrained=False, in_chans=1, out_indices=(0, 1, 2)
+        probe = timm.create_model(name, features_only=True, pretrained=False, in_chans=1)
+    except Exception as exc:  # unknown name, or no feature extraction for this architecture
+        raise ValueError(f"{argument}: cannot build timm model {name!r}: {exc}") from exc
+    found = list(probe.feature_info.reduction())
+    if not all(s in found for s in strides):
+        need = ", ".join(str(s) for s in strides)
+        raise ValueError(
+            f"{argument}: timm model {name!r} has feature strides {found}; need {need}"
         )
-    except Exception as exc:  # unknown name or an architecture without these indices
-        raise ValueError(f"backbone: cannot build timm model {name!r}: {exc}") from exc
-    reductions = tuple(model.feature_info.reduction())
-    if reductions != (2, 4, 8):
-        full = timm.create_model(name, features_only=True, pretrained=False, in_chans=1)
-        red = list(full.feature_info.reduction())
-        if not all(s in red for s in (2, 4, 8)):
-            raise ValueError(
-                f"backbone: timm model {name!r} has feature strides {red}; need 2, 4 and 8"
-            )
-        model = timm.create_model(
-            name, features_only=True, pretrained=False, in_chans=1,
-            out_indices=tuple(red.index(s) for s in (2, 4, 8)),
-        )  # fmt: skip
-    return model, tuple(model.feature_info.channels())
+    body = timm.create_model(
+        name, features_only=True, pretrained=False, in_chans=1,
+        out_indices=tuple(found.index(s) for s in strides),
+    )  # fmt: skip
+    return body, tuple(int(c) for c in body.feature_info.channels())
 
 
 def _load_body_weights(body: nn.Module, path: Union[str, os.PathLike]) -> None:
@@ -408,7 +410,7 @@ class Backbone(nn.Module):
             self.body: nn.Module = TinyCNN()
             channels = self.body.channels
         else:
-            self.body, channels = _timm_body(name)
+            self.body, channels = timm_body(name, (2, 4, 8))
         if weights_path is not None:
             _load_body_weights(self.body, weights_path)
         self.channels = tuple(int(c) for c in channels)  # at strides 2, 4, 8

@@ -74,7 +74,7 @@ from diffreg_plugin.adapters.matr2d3d import (
     superpixel_grids,
 )
 from diffreg_plugin.attention import InterleavedTransformer
-from diffreg_plugin.bench.eloftr_host import TinyCNN
+from diffreg_plugin.bench.eloftr_host import TinyCNN, timm_body
 from diffreg_plugin.bench.lepard_host import PointEncoder as _KnnPointEncoder
 from diffreg_plugin.bench.lepard_host import farthest_point_sampling
 from diffreg_plugin.config import Config
@@ -401,25 +401,6 @@ class Matr2D3DHostConfig(Config):
             )
 
 
-def _timm_body(name: str) -> tuple[nn.Module, tuple[int, int]]:
-    """A timm ``features_only`` CNN (``pretrained=False``) giving its stride-2 and -8 maps."""
-    import timm  # a core dependency; imported here to keep the module import light
-
-    try:
-        probe = timm.create_model(name, features_only=True, pretrained=False, in_chans=1)
-    except Exception as exc:  # unknown name, or no feature extraction for this architecture
-        raise ValueError(f"image_backbone: cannot build timm model {name!r}: {exc}") from exc
-    strides = list(probe.feature_info.reduction())
-    if 2 not in strides or 8 not in strides:
-        raise ValueError(f"image_backbone: timm model {name!r} has strides {strides}; need 2 and 8")
-    picks = (strides.index(2), strides.index(8))
-    body = timm.create_model(
-        name, features_only=True, pretrained=False, in_chans=1, out_indices=picks
-    )  # only the stages up to stride 8 are kept
-    channels = body.feature_info.channels()
-    return body, (int(channels[0]), int(channels[1]))
-
-
 class ImageEncoder(nn.Module):
     """(1, 1, H, W) image -> [fine (1, fine_dim, H, W), coarse (1, d_model, H/8, W/8)].
 
@@ -439,7 +420,7 @@ class ImageEncoder(nn.Module):
             c2, c8 = 32, 128
             self._picks = (0, 2)
         else:
-            self.body, (c2, c8) = _timm_body(name)
+            self.body, (c2, c8) = timm_body(name, (2, 8), "image_backbone")
             self._picks = (0, 1)
         self.coarse = nn.Conv2d(c8, d_model, 1)
         self.fine = nn.Conv2d(c2, fine_dim, 1)
