@@ -85,9 +85,11 @@ def test_unknown_scorer_fails_at_construction():
 
 
 def test_defaults_of_the_heads():
-    for name in ("generic", "rigid3d", "deformable3d", "image2d", "cross2d3d"):
+    for name in ("generic", "rigid3d", "image2d", "cross2d3d"):
         cfg = drp.DENOISERS.get(name).config_class()
         assert (cfg.x0_update, cfg.renoise) == ("hard", "fresh"), name
+    cfg = drp.DENOISERS.get("deformable3d").config_class()  # measured: soft DDIM is better there
+    assert (cfg.x0_update, cfg.renoise) == ("soft", "ddim")
     assert drp.DENOISERS.get("rigid3d").config_class().scorer == "rigid_inliers"
     assert drp.DENOISERS.get("deformable3d").config_class().scorer == "isometry"
     assert small_head("rigid3d").warp.mass0 is None  # no mass channel by default

@@ -84,13 +84,18 @@ class Rigid3DConfig(GenericConfig):
 class Deformable3DConfig(Rigid3DConfig):
     """Options of the ``deformable3d`` head: Gaussian noise, per-point soft flow warp.
 
-    voxel_size defaults to 0.04 (Lepard's and Diff-Reg's 4DMatch value, metres).
+    voxel_size defaults to 0.04 (Lepard's and Diff-Reg's 4DMatch value, metres). The chain
+    defaults to soft DDIM updates: measured on two trained heads (``bench.chains``), they beat
+    hard estimates with fresh noise at 10 steps and for the warm start (4DMatch-like NFMR +0.02
+    against +0.005 to +0.01 over 1 step) and tie at 4 steps; the rigid head is the other way.
     """
 
     noise: str = "gaussian"
     embedding: str = "flow_rotary"
     voxel_size: float = 0.04
     scorer: str = "isometry"
+    x0_update: str = "soft"
+    renoise: str = "ddim"
 
 
 @DENOISERS.register("rigid3d")
