@@ -79,6 +79,7 @@ def test_every_denoiser_exports_one_step(name):
     inputs = dict(x_t=x_t, t=t, feats0=cond.feats0, feats1=cond.feats1, mask0=cond.mask0,
                   mask1=cond.mask1, pos0=cond.pos0, pos1=cond.pos1)  # fmt: skip
     step = X.DenoiseStep(head, extras=dict(cond.extras))
+    # non-strict tracing (not a state-dict load), as export_denoise_step does
     program = torch.export.export(step, (), kwargs=inputs, strict=False)
     with torch.no_grad():
         torch.testing.assert_close(program.module()(**inputs), step(**inputs))
