@@ -6,6 +6,8 @@ argument and the expected shape/dtype, so a user never meets a crash deep inside
 
 from __future__ import annotations
 
+import math
+import numbers
 import sys
 from typing import Optional, Sequence, Union
 
@@ -96,6 +98,21 @@ def check_same_device(**tensors: Optional[torch.Tensor]) -> None:
     if len(set(devices.values())) > 1:
         listing = ", ".join(f"{n} on {d}" for n, d in devices.items())
         raise ValueError(f"all inputs must be on one device, got {listing}")
+
+
+def check_int(name: str, value: object, low: int = 1) -> int:
+    """``value`` as an int >= ``low`` (bool refused), else a ValueError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+        raise ValueError(f"{name}: expected an int >= {low}, got {value!r}")
+    return int(value)
+
+
+def check_positive(name: str, value: object) -> float:
+    """``value`` as a finite float > 0 (bool, NaN, inf refused), else a ValueError naming it."""
+    ok = not isinstance(value, bool) and isinstance(value, numbers.Real)
+    if not (ok and math.isfinite(value) and value > 0):
+        raise ValueError(f"{name}: expected a finite float > 0, got {value!r}")
+    return float(value)
 
 
 def check_finite(name: str, x: torch.Tensor) -> None:

@@ -34,13 +34,12 @@ projection of a noisy input; no parameter sits upstream of it).
 
 from __future__ import annotations
 
-import numbers
 from typing import Any, NamedTuple, Optional
 
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_tensor, is_tracing
+from ._checks import check_int, check_positive, check_tensor, is_tracing
 from .api import MatchingCondition, Tokens
 from .embeddings import fourier_features
 from .embeddings3d import soft_targets
@@ -205,18 +204,6 @@ def _geometry_dtype(device: torch.device) -> torch.dtype:
     return torch.float32 if device.type == "mps" else torch.float64
 
 
-def _check_int(name: str, value: object, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
-        raise ValueError(f"{name}: expected an int >= {low}, got {value!r}")
-    return int(value)
-
-
-def _check_positive(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not value > 0:
-        raise ValueError(f"{name}: expected a float > 0, got {value!r}")
-    return float(value)
-
-
 class _CrossFourierEmbedding(nn.Module):
     """Shared part: the 2D code layer, per-side flag/mass layers, the forward."""
 
@@ -226,8 +213,8 @@ class _CrossFourierEmbedding(nn.Module):
 
     def __init__(self, d_model: int, n_freqs: int = 10) -> None:
         super().__init__()
-        self.d_model = _check_int("d_model", d_model, 1)
-        self.n_freqs = _check_int("n_freqs", n_freqs, 1)
+        self.d_model = check_int("d_model", d_model, 1)
+        self.n_freqs = check_int("n_freqs", n_freqs, 1)
         # One code layer per modality, shared by both sides: partners get equal codes.
         self.code2 = nn.Linear(4 * self.n_freqs, d_model)
         # [row mass, degenerate, front, inside the image]; [column mass (, valid depth)].
@@ -318,7 +305,7 @@ class LiftedProcrustesFourierEmbedding(_CrossFourierEmbedding):
 
     def __init__(self, d_model: int, n_freqs: int = 10, position_scale: float = 4.0) -> None:
         super().__init__(d_model, n_freqs)
-        self.position_scale = _check_positive("position_scale", position_scale)
+        self.position_scale = check_positive("position_scale", position_scale)
         self.code3 = nn.Linear(6 * self.n_freqs, d_model)
 
     @torch.no_grad()
@@ -401,8 +388,8 @@ class PnPFourierEmbedding(_CrossFourierEmbedding):
         robust_iters: int = 0,
     ) -> None:
         super().__init__(d_model, n_freqs)
-        self.refine_steps = _check_int("refine_steps", refine_steps, 0)
-        self.robust_iters = _check_int("robust_iters", robust_iters, 0)
+        self.refine_steps = check_int("refine_steps", refine_steps, 0)
+        self.robust_iters = check_int("robust_iters", robust_iters, 0)
 
     @torch.no_grad()
     def warp(self, p_t: Tensor, cond: MatchingCondition) -> CrossWarp:

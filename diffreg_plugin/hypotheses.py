@@ -21,12 +21,10 @@ what its read-out would return.
 
 from __future__ import annotations
 
-import numbers
-from typing import Any
-
 import torch
 from torch import Tensor
 
+from ._checks import check_int, check_positive
 from .api import MatchingCondition
 from .geometry import mutual_max_mask, weighted_procrustes
 from .registry import SCORERS
@@ -45,18 +43,6 @@ def _hard_partners(matrix: Tensor, cond: MatchingCondition, threshold: float, na
     x = cond.pos0.to(dtype)
     y = torch.gather(cond.pos1.to(dtype), 1, j[..., None].expand(-1, -1, cond.pos1.shape[-1]))
     return matched, x, y
-
-
-def _positive(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not value > 0:
-        raise ValueError(f"{name}: expected a number > 0, got {value!r}")
-    return float(value)
-
-
-def _count(name: str, value: Any) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
-        raise ValueError(f"{name}: expected an int >= 1, got {value!r}")
-    return int(value)
 
 
 @SCORERS.register("confidence")
@@ -83,8 +69,8 @@ def rigid_inlier_score(
     solved in one batched Procrustes; an item with fewer than 3 hard matches scores its match
     count. ``radius`` is in the units of ``cond.pos0``/``pos1``.
     """
-    radius = _positive("radius", radius)
-    hypotheses = _count("hypotheses", hypotheses)
+    radius = check_positive("radius", radius)
+    hypotheses = check_int("hypotheses", hypotheses)
     matched, x, y = _hard_partners(matrix, cond, threshold, "rigid_inliers")
     B, M, D = x.shape
     count = matched.sum(-1)
@@ -122,8 +108,8 @@ def isometry_score(
     to i, ``| |x_i - x_n| - |y_j - y_n| | < radius`` (a near-isometric motion keeps local
     distances; wrong matches break them). ``radius`` is in the units of the positions. (B,).
     """
-    radius = _positive("radius", radius)
-    k = _count("k", k)
+    radius = check_positive("radius", radius)
+    k = check_int("k", k)
     matched, x, y = _hard_partners(matrix, cond, threshold, "isometry")
     B, M, _ = x.shape
     if M < 2:
