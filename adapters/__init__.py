@@ -3,12 +3,13 @@
 Importing this package registers the built-in adapters in ``diffreg_plugin.registry.ADAPTERS``.
 """
 
-from .base import Adapter, HostCheckError, TapData, bind_arguments
-from .eloftr import ELoFTRAdapter
-from .generic import GenericAdapter
-from .kornia_loftr import KorniaLoFTRAdapter, set_train_mode
-from .lepard import LepardAdapter
-from .matr2d3d import Matr2D3DAdapter
+from diffreg_plugin.adapters.eloftr import ELoFTRAdapter
+from diffreg_plugin.adapters.generic import GenericAdapter
+from diffreg_plugin.adapters.kornia_loftr import KorniaLoFTRAdapter, set_train_mode
+from diffreg_plugin.adapters.lepard import LepardAdapter
+from diffreg_plugin.adapters.matr2d3d import Matr2D3DAdapter
+
+from diffreg_plugin.adapter import Adapter, HostCheckError, TapData, bind_arguments
 
 __all__ = [
     "Adapter",

@@ -77,11 +77,10 @@ from typing import Any, NamedTuple, Optional, Sequence
 import torch
 from torch import Tensor, nn
 
+from diffreg_plugin.adapter import Adapter, HostCheckError, TapData, bind_arguments, host_condition
 from diffreg_plugin.api import MatchingCondition
 from diffreg_plugin.projections import dual_softmax
 from diffreg_plugin.registry import ADAPTERS
-
-from .base import Adapter, HostCheckError, TapData, bind_arguments, host_condition
 
 __all__ = [
     "COARSE_MATCHING_PARAMS",

@@ -18,9 +18,8 @@ from typing import Any, Callable, Optional, Sequence, Union
 
 from torch import Tensor, nn
 
+from diffreg_plugin.adapter import Adapter, TapData
 from diffreg_plugin.registry import ADAPTERS
-
-from .base import Adapter, TapData
 
 __all__ = ["GenericAdapter"]
 

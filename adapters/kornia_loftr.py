@@ -81,17 +81,16 @@ from collections.abc import Mapping
 from typing import Any, Callable, Optional
 
 import torch
-from torch import Tensor, nn
-
-from diffreg_plugin.registry import ADAPTERS
-
-from .base import HostCheckError, TapData, bind_arguments, host_condition
-from .eloftr import (
+from diffreg_plugin.adapters.eloftr import (
     COARSE_MATCHING_PARAMS,
     _coarse_mask,
     _CoarseMatchingAdapter,
     coarse_grid_positions,
 )
+from torch import Tensor, nn
+
+from diffreg_plugin.adapter import HostCheckError, TapData, bind_arguments, host_condition
+from diffreg_plugin.registry import ADAPTERS
 
 __all__ = ["KorniaLoFTRAdapter", "set_train_mode", "supervise_coarse"]
 

@@ -42,10 +42,15 @@ from typing import Any, Optional
 import torch
 from torch import Tensor, nn
 
+from diffreg_plugin.adapter import (
+    Adapter,
+    HostCheckError,
+    TapData,
+    bind_arguments,
+    resolve_submodule,
+)
 from diffreg_plugin.api import MatchingCondition, SampleOutput
 from diffreg_plugin.registry import ADAPTERS
-
-from .base import Adapter, HostCheckError, TapData, bind_arguments, resolve_submodule
 
 __all__ = ["LepardAdapter", "LEPARD_MATCHING_PARAMS", "coarse_matches_to_matrix"]
 

@@ -5,8 +5,8 @@ Importing the package loads torch only: no optional package (open3d, ...), nothi
 network.
 """
 
-from . import metrics
-from .api import (
+from diffreg_plugin import metrics
+from diffreg_plugin.api import (
     DenoiseOutput,
     DenoiserConfig,
     LossOutput,
@@ -16,8 +16,8 @@ from .api import (
     Tokens,
     create_denoiser,
 )
-from .diffusion import DDIMSampler, NoiseSchedule, q_sample, sample_noise
-from .geometry import (
+from diffreg_plugin.diffusion import DDIMSampler, NoiseSchedule, q_sample, sample_noise
+from diffreg_plugin.geometry import (
     Matches,
     ProcrustesResult,
     apply_transform,
@@ -25,9 +25,9 @@ from .geometry import (
     mutual_max_mask,
     weighted_procrustes,
 )
-from .losses import focal_loss, matchability_loss, nll_loss
-from .projections import dual_softmax, sinkhorn, softmax
-from .registry import (
+from diffreg_plugin.losses import focal_loss, matchability_loss, nll_loss
+from diffreg_plugin.projections import dual_softmax, sinkhorn, softmax
+from diffreg_plugin.registry import (
     ADAPTERS,
     DENOISERS,
     EMBEDDINGS,
@@ -38,7 +38,7 @@ from .registry import (
     Registry,
     list_plugins,
 )
-from .wrap import (
+from diffreg_plugin.wrap import (
     WrapState,
     add_diffusion_loss,
     get_state,

@@ -107,6 +107,21 @@ def check_int(name: str, value: object, low: int = 1) -> int:
     return int(value)
 
 
+def check_int_pair(name: str, value: object, low: int = 1) -> tuple[int, int]:
+    """``value`` as two ints >= ``low`` (such as a grid's ``(h, w)``), else a ValueError."""
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 2:
+        raise ValueError(f"{name}: expected two ints (h, w), got {value!r}")
+    return check_int(name, value[0], low), check_int(name, value[1], low)
+
+
+def check_real(name: str, value: object) -> float:
+    """``value`` as a finite float (bool, NaN, inf refused), else a ValueError naming it."""
+    ok = not isinstance(value, bool) and isinstance(value, numbers.Real)
+    if not (ok and math.isfinite(value)):
+        raise ValueError(f"{name}: expected a finite float, got {value!r}")
+    return float(value)
+
+
 def check_positive(name: str, value: object) -> float:
     """``value`` as a finite float > 0 (bool, NaN, inf refused), else a ValueError naming it."""
     ok = not isinstance(value, bool) and isinstance(value, numbers.Real)

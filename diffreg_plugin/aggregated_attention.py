@@ -38,8 +38,8 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
-from .attention import _key_mask, apply_rotary
-from .positional import rope_2d
+from diffreg_plugin.attention import _key_mask, apply_rotary
+from diffreg_plugin.positional import rope_2d
 
 __all__ = ["AggregatedAttentionLayer", "AggregatedTransformer", "grid_rope", "check_grid"]
 

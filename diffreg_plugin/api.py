@@ -22,12 +22,25 @@ from typing import Any, ClassVar, Mapping, NamedTuple, Optional
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_finite, check_mask, check_same_device, check_tensor, is_tracing
-from .config import Config
-from .diffusion import RENOISE, X0_UPDATES, DDIMSampler, NoiseSchedule, q_sample, sample_noise
-from .geometry import mutual_max_mask
-from .losses import matchability_loss
-from .registry import DENOISERS, LOSSES, PROJECTIONS, SCORERS
+from diffreg_plugin._checks import (
+    check_finite,
+    check_mask,
+    check_same_device,
+    check_tensor,
+    is_tracing,
+)
+from diffreg_plugin.config import Config
+from diffreg_plugin.diffusion import (
+    RENOISE,
+    X0_UPDATES,
+    DDIMSampler,
+    NoiseSchedule,
+    q_sample,
+    sample_noise,
+)
+from diffreg_plugin.geometry import mutual_max_mask
+from diffreg_plugin.losses import matchability_loss
+from diffreg_plugin.registry import DENOISERS, LOSSES, PROJECTIONS, SCORERS
 
 # True while sample() runs its own loop (its x_t needs no finiteness read per step).
 _SAMPLING: contextvars.ContextVar[bool] = contextvars.ContextVar("diffreg_sampling", default=False)

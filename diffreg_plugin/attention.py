@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
-from ._checks import is_tracing
+from diffreg_plugin._checks import is_tracing
 
 
 def rotate_half(x: Tensor) -> Tensor:

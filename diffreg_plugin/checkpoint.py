@@ -33,8 +33,8 @@ from typing import Any, Dict, Mapping, Optional, Tuple, Union
 import torch
 from torch import nn
 
-from .api import MatchingMatrixDenoiser
-from .registry import DENOISERS
+from diffreg_plugin.api import MatchingMatrixDenoiser
+from diffreg_plugin.registry import DENOISERS
 
 __all__ = [
     "FORMAT",
@@ -53,8 +53,8 @@ VERSION = 1
 
 #: Host classes a checkpoint may rebuild: name -> (module, class, config class).
 HOSTS: Dict[str, Tuple[str, str, str]] = {
-    "lepard_host": ("diffreg_plugin.bench.lepard_host", "LepardHost", "LepardHostConfig"),
-    "eloftr_host": ("diffreg_plugin.bench.eloftr_host", "ELoFTRHost", "ELoFTRHostConfig"),
+    "lepard_host": ("diffreg_plugin.bench.hosts.lepard", "LepardHost", "LepardHostConfig"),
+    "eloftr_host": ("diffreg_plugin.bench.hosts.eloftr", "ELoFTRHost", "ELoFTRHostConfig"),
 }
 
 PathLike = Union[str, Path]
@@ -95,7 +95,7 @@ def _state(module: nn.Module, dtype: Optional[torch.dtype]) -> Dict[str, torch.T
 
 
 def _entry(module: nn.Module, dtype: Optional[torch.dtype], name: Optional[str]) -> dict:
-    from .wrap import is_wrapped
+    from diffreg_plugin.wrap import is_wrapped
 
     if is_wrapped(module):
         raise ValueError(

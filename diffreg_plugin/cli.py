@@ -2,14 +2,14 @@
 
 ``diffreg plugins`` lists every registry's names with the distribution providing each;
 ``diffreg bench-ops``, ``diffreg bench-scale`` and ``diffreg demo`` hand their parsed options to
-``diffreg_plugin.bench.ops.main``, ``diffreg_plugin.bench.scale.main`` and
-``diffreg_plugin.bench.demo.main``; ``diffreg bench TASK``
-runs ``rigid3d`` / ``nonrigid3d`` (``diffreg_plugin.bench.registration3d.main``) or the
-synthetic ``permutation`` problem (``diffreg_plugin.bench.demo.main_permutation``);
+``diffreg_plugin.bench.runners.ops.main``, ``diffreg_plugin.bench.runners.scale.main`` and
+``diffreg_plugin.apps.demo.main``; ``diffreg bench TASK``
+runs ``rigid3d`` / ``nonrigid3d`` (``diffreg_plugin.bench.runners.registration3d.main``) or the
+synthetic ``permutation`` problem (``diffreg_plugin.apps.demo.main_permutation``);
 ``diffreg register SRC TGT`` registers two point cloud files with the shipped weights
-(``diffreg_plugin.bench.registration3d.main_register``); ``diffreg match IMG0 IMG1`` matches
+(``diffreg_plugin.apps.register.main_register``); ``diffreg match IMG0 IMG1`` matches
 two image files with the shipped 2D weights and draws the matches
-(``diffreg_plugin.bench.match2d.main``). Heavy modules (torch, the built-ins)
+(``diffreg_plugin.apps.match.main``). Heavy modules (torch, the built-ins)
 are imported inside the subcommands, so ``diffreg --help`` stays fast.
 """
 
@@ -46,7 +46,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, --version, usage errors
         return _exit_code(exc.code)
-    from .registry import PluginError  # light: no torch, no entry-point listing
+    from diffreg_plugin.registry import PluginError  # light: no torch, no entry-point listing
 
     try:
         return _exit_code(args.handler(args))
@@ -314,7 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 # ----- subcommands -----------------------------------------------------------------------------
 def _cmd_plugins(args: argparse.Namespace) -> int:
-    from .registry import REGISTRIES, PluginError
+    from diffreg_plugin.registry import REGISTRIES, PluginError
 
     listing: dict[str, dict[str, str]] = {}
     problems: dict[str, str] = {}  # registry -> why its names are missing
@@ -346,39 +346,39 @@ def _cmd_plugins(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_ops(args: argparse.Namespace) -> Any:
-    run = _lazy_main("diffreg_plugin.bench.ops", "bench-ops")
+    run = _lazy_main("diffreg_plugin.bench.runners.ops", "bench-ops")
     return EXIT_ERROR if run is None else run(args)
 
 
 def _cmd_bench_scale(args: argparse.Namespace) -> Any:
-    run = _lazy_main("diffreg_plugin.bench.scale", "bench-scale")
+    run = _lazy_main("diffreg_plugin.bench.runners.scale", "bench-scale")
     return EXIT_ERROR if run is None else run(args)
 
 
 def _cmd_demo(args: argparse.Namespace) -> Any:
-    run = _lazy_main("diffreg_plugin.bench.demo", "demo")
+    run = _lazy_main("diffreg_plugin.apps.demo", "demo")
     return EXIT_ERROR if run is None else run(args)
 
 
 def _cmd_bench(args: argparse.Namespace) -> Any:
     if args.task == "permutation":
-        run = _lazy_main("diffreg_plugin.bench.demo", "bench permutation", "main_permutation")
+        run = _lazy_main("diffreg_plugin.apps.demo", "bench permutation", "main_permutation")
     elif args.task == "cross2d3d":
-        run = _lazy_main("diffreg_plugin.bench.registration2d3d", "bench cross2d3d")
+        run = _lazy_main("diffreg_plugin.bench.runners.registration2d3d", "bench cross2d3d")
     elif args.task == "image2d":
-        run = _lazy_main("diffreg_plugin.bench.matching2d", "bench image2d")
+        run = _lazy_main("diffreg_plugin.bench.runners.matching2d", "bench image2d")
     else:
-        run = _lazy_main("diffreg_plugin.bench.registration3d", f"bench {args.task}")
+        run = _lazy_main("diffreg_plugin.bench.runners.registration3d", f"bench {args.task}")
     return EXIT_ERROR if run is None else run(args)
 
 
 def _cmd_register(args: argparse.Namespace) -> Any:
-    run = _lazy_main("diffreg_plugin.bench.registration3d", "register", "main_register")
+    run = _lazy_main("diffreg_plugin.apps.register", "register", "main_register")
     return EXIT_ERROR if run is None else run(args)
 
 
 def _cmd_match(args: argparse.Namespace) -> Any:
-    run = _lazy_main("diffreg_plugin.bench.match2d", "match")
+    run = _lazy_main("diffreg_plugin.apps.match", "match")
     return EXIT_ERROR if run is None else run(args)
 
 

@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .api import DenoiseOutput, MatchingCondition, MatchingMatrixDenoiser
+from diffreg_plugin.api import DenoiseOutput, MatchingCondition, MatchingMatrixDenoiser
 
 __all__ = ["DEFAULT_BUCKETS", "compile_denoiser", "decompile_denoiser", "is_compiled"]
 

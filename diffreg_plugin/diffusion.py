@@ -21,7 +21,7 @@ from typing import NamedTuple, Optional, Sequence, Union
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_tensor, is_tracing
+from diffreg_plugin._checks import check_tensor, is_tracing
 
 SCHEDULES = ("cosine", "linear")
 NOISE_MODELS = ("gaussian", "rigid")

@@ -4,19 +4,21 @@ An embedding is registered in ``EMBEDDINGS`` as a class built with ``cls(d_model
 whose forward is ``(p_t, cond, tokens) -> Tokens``: it receives the projected noisy matrix
 ``p_t (B, M, N)``, the condition and the denoiser's base tokens, and returns tokens enriched with
 what ``p_t`` implies (a warp), optionally with positional codes for the attention layers.
+
+This module holds the contract's helpers; the concrete embeddings live with their heads in
+:mod:`diffreg_plugin.heads` (``soft_warp`` and ``none`` in ``generic``).
 """
 
 from __future__ import annotations
 
 import inspect
 import math
-from typing import Any, Mapping, Optional
+from typing import Any, Mapping
 
 import torch
 from torch import Tensor, nn
 
-from .api import MatchingCondition, Tokens
-from .registry import EMBEDDINGS
+from diffreg_plugin.registry import EMBEDDINGS
 
 
 def build_embedding(
@@ -46,71 +48,3 @@ def fourier_features(x: Tensor, n_freqs: int) -> Tensor:
     freqs = math.pi * 2.0 ** torch.arange(n_freqs, device=x.device, dtype=x.dtype)
     angles = (x[..., None] * freqs).flatten(-2)
     return torch.cat([torch.sin(angles), torch.cos(angles)], dim=-1)
-
-
-def soft_partners(p: Tensor, values1: Tensor, eps: float = 1e-6) -> tuple[Tensor, Tensor]:
-    """Expected partner values of each row under ``p`` and the row's match mass.
-
-    Args:
-        p: (B, M, N) non-negative matrix.
-        values1: (B, N, C) values of the columns.
-
-    Returns:
-        (B, M, C) mass-normalised average of ``values1`` per row, and the row mass (B, M, 1).
-    """
-    mass = p.sum(dim=-1, keepdim=True)
-    return (p @ values1) / (mass + eps), mass
-
-
-@EMBEDDINGS.register("soft_warp")
-class SoftWarpEmbedding(nn.Module):
-    """Generic match-to-warp: each token learns where the matrix sends it.
-
-    For every row token, the soft partner under ``p_t`` (the row-normalised average of the other
-    side's tokens and, when the condition has positions, of their positions) and the row's match
-    mass; symmetrically for the columns with ``p_t`` transposed. The result is added to the tokens.
-
-    Args:
-        d_model: token width.
-        n_freqs: Fourier frequencies for warped positions (positions are expected in unit scale).
-        use_positions: also encode warped positions; the condition must then carry ``pos0`` and
-            ``pos1`` (off by default so that every parameter is used in every step).
-    """
-
-    def __init__(self, d_model: int, n_freqs: int = 6, use_positions: bool = False) -> None:
-        super().__init__()
-        self.n_freqs = n_freqs
-        self.use_positions = use_positions
-        self.partner = nn.Linear(d_model, d_model)
-        self.mass = nn.Linear(1, d_model)
-        self.position = nn.Linear(3 * 2 * n_freqs, d_model) if use_positions else None
-
-    def _side(
-        self, p: Tensor, other_tokens: Tensor, other_pos: Optional[Tensor], tokens: Tensor
-    ) -> Tensor:
-        partner, mass = soft_partners(p, other_tokens)
-        out = tokens + self.partner(partner) + self.mass(mass)
-        if self.position is not None and other_pos is not None:
-            pos = nn.functional.pad(other_pos, (0, 3 - other_pos.shape[-1])).to(p.dtype)
-            warped, _ = soft_partners(p, pos)
-            out = out + self.position(fourier_features(warped, self.n_freqs))
-        return out
-
-    def forward(self, p_t: Tensor, cond: MatchingCondition, tokens: Tokens) -> Tokens:
-        if self.position is not None and (cond.pos0 is None or cond.pos1 is None):
-            raise ValueError("soft_warp with use_positions=True needs cond.pos0 and cond.pos1")
-        p_t = p_t.to(tokens.tok0.dtype)
-        tok0 = self._side(p_t, tokens.tok1, cond.pos1, tokens.tok0)
-        tok1 = self._side(p_t.transpose(1, 2), tokens.tok0, cond.pos0, tokens.tok1)
-        return Tokens(tok0, tok1, tokens.pe0, tokens.pe1)
-
-
-@EMBEDDINGS.register("none")
-class NoEmbedding(nn.Module):
-    """Ignores the noisy matrix (an ablation: the head becomes a plain matcher)."""
-
-    def __init__(self, d_model: int) -> None:
-        super().__init__()
-
-    def forward(self, p_t: Tensor, cond: MatchingCondition, tokens: Tokens) -> Tokens:
-        return tokens

@@ -35,9 +35,9 @@ from typing import Any, Mapping, Optional, Sequence, Union
 import torch
 from torch import Tensor, nn
 
-from .api import MatchingCondition, MatchingMatrixDenoiser
-from .diffusion import DDIMSampler, sample_noise
-from .geometry import mutual_max_mask
+from diffreg_plugin.api import MatchingCondition, MatchingMatrixDenoiser
+from diffreg_plugin.diffusion import DDIMSampler, sample_noise
+from diffreg_plugin.geometry import mutual_max_mask
 
 __all__ = [
     "DenoiseStep",

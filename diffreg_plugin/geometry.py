@@ -13,8 +13,8 @@ from typing import NamedTuple, Optional
 import torch
 from torch import Tensor
 
-from ._checks import check_mask, check_same_device, check_tensor, is_tracing
-from ._numerics import autocast_off
+from diffreg_plugin._checks import check_mask, check_same_device, check_tensor, is_tracing
+from diffreg_plugin._numerics import autocast_off
 
 __all__ = [
     "Matches",
@@ -23,6 +23,9 @@ __all__ = [
     "ProcrustesResult",
     "weighted_procrustes",
     "apply_transform",
+    "ransac_procrustes",
+    "icp_refine",
+    "interpolate_flow",
 ]
 
 
@@ -280,3 +283,127 @@ def apply_transform(points: Tensor, R: Tensor, t: Tensor) -> Tensor:
     check_same_device(points=points, R=R, t=t)
     dtype = torch.promote_types(torch.promote_types(points.dtype, R.dtype), t.dtype)
     return points.to(dtype) @ R.to(dtype).transpose(1, 2) + t.to(dtype)[:, None, :]
+
+
+# ----- robust estimators on correspondences ------------------------------------------------
+def ransac_procrustes(
+    src: Tensor,
+    tgt: Tensor,
+    *,
+    iterations: int = 1000,
+    tau: float = 0.08,
+    refine: int = 3,
+    generator: Optional[torch.Generator] = None,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """A rigid pose from putative correspondences: RANSAC over 3-point Procrustes hypotheses.
+
+    ``iterations`` triplets are drawn at once and solved in one batched
+    :func:`~diffreg_plugin.geometry.weighted_procrustes` call; the hypothesis with the most
+    correspondences within ``tau`` wins (degenerate triplets count none), then its inliers are
+    refitted ``refine`` times (inliers recomputed after each fit).
+
+    Args:
+        src: (K, 3) source points of the correspondences.
+        tgt: (K, 3) target points.
+        iterations: number of hypotheses (>= 1).
+        tau: inlier distance, unit of the points.
+        refine: refits on the inliers.
+        generator: random generator of the triplets (CPU).
+
+    Returns:
+        (R (3, 3), t (3,), inliers (K,) bool) with ``tgt ~= src @ R.T + t``. With fewer than 3
+        correspondences (or only degenerate triplets) R is the identity and t the centroid
+        difference (0 for none), and ``inliers`` is all False: no pose was determined.
+    """
+    src, tgt = src.detach().double(), tgt.detach().double()
+    K = src.shape[0]
+    eye = torch.eye(3, dtype=torch.float64)
+    none = torch.zeros(K, dtype=torch.bool)
+    if K < 3:
+        t = tgt.mean(0) - src.mean(0) if K else torch.zeros(3, dtype=torch.float64)
+        return eye, t, none
+    idx = torch.randint(0, K, (iterations, 3), generator=generator)
+    fit = weighted_procrustes(src[idx], tgt[idx])
+    pred = src[None] @ fit.R.transpose(1, 2) + fit.t[:, None, :]  # (H, K, 3)
+    close = (pred - tgt[None]).norm(dim=-1) < tau
+    repeated = (idx[:, 0] == idx[:, 1]) | (idx[:, 0] == idx[:, 2]) | (idx[:, 1] == idx[:, 2])
+    count = close.sum(1).masked_fill(fit.degenerate | repeated, -1)
+    best = int(count.argmax())
+    if int(count[best]) < 3:
+        return eye, tgt.mean(0) - src.mean(0), none
+    R, t, inliers = fit.R[best], fit.t[best], close[best]
+    for _ in range(refine):
+        again = weighted_procrustes(src[None], tgt[None], mask=inliers[None])
+        if bool(again.degenerate[0]):
+            break
+        R, t = again.R[0], again.t[0]
+        new = (src @ R.T + t - tgt).norm(dim=-1) < tau
+        if int(new.sum()) < 3 or torch.equal(new, inliers):
+            break
+        inliers = new
+    return R, t, inliers
+
+
+def icp_refine(
+    src: Tensor,
+    tgt: Tensor,
+    R: Tensor,
+    t: Tensor,
+    *,
+    iterations: int = 30,
+    max_distance: float = 0.05,
+) -> tuple[Tensor, Tensor, float]:
+    """Point-to-point ICP from an initial pose (nearest neighbours within ``max_distance``).
+
+    Used by ``diffreg register`` after RANSAC (the benchmark's learned rows report the RANSAC
+    pose itself).
+
+    Args:
+        src: (P, 3) source cloud. tgt: (Q, 3) target cloud.
+        R: (3, 3), t: (3,): the initial pose, ``tgt ~= src @ R.T + t``.
+        iterations: most ICP iterations.
+        max_distance: correspondence distance, unit of the points.
+
+    Returns:
+        (R, t, overlap): the refined pose (the initial one when fewer than 3 points are ever
+        within ``max_distance``) and the fraction of source points within it at the end.
+    """
+    src, tgt = src.detach().double(), tgt.detach().double()
+    R, t = R.detach().double(), t.detach().double()
+    fraction = 0.0
+    for _ in range(iterations):
+        d, j = torch.cdist(src @ R.T + t, tgt).min(1)
+        keep = d < max_distance
+        fraction = float(keep.double().mean())
+        if int(keep.sum()) < 3:
+            break
+        fit = weighted_procrustes(src[keep][None], tgt[j[keep]][None])
+        if bool(fit.degenerate[0]):
+            break
+        step = (fit.R[0] - R).abs().max() + (fit.t[0] - t).abs().max()
+        R, t = fit.R[0], fit.t[0]
+        if float(step) < 1e-7:
+            break
+    return R, t, fraction
+
+
+def interpolate_flow(anchor_src: Tensor, anchor_tgt: Tensor, query: Tensor, k: int = 3) -> Tensor:
+    """Flow at ``query`` points blended from matched anchors (inverse distance, k nearest).
+
+    Args:
+        anchor_src: (A, 3) matched source points. anchor_tgt: (A, 3) their matched targets.
+        query: (Q, 3) source points to move.
+        k: anchors blended per query point.
+
+    Returns:
+        (Q, 3) float64 flow; zeros when there is no anchor (nothing is known: no motion).
+    """
+    query = query.detach().double()
+    if anchor_src.shape[0] == 0:
+        return torch.zeros_like(query)
+    a = anchor_src.detach().double()
+    flow = anchor_tgt.detach().double() - a
+    d = torch.cdist(query, a, compute_mode="donot_use_mm_for_euclid_dist")
+    d_k, idx = d.topk(min(k, a.shape[0]), dim=1, largest=False)
+    w = 1.0 / d_k.clamp_min(1e-10)
+    return (w[..., None] * flow[idx]).sum(1) / w.sum(1, keepdim=True)

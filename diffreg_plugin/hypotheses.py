@@ -24,10 +24,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ._checks import check_int, check_positive
-from .api import MatchingCondition
-from .geometry import mutual_max_mask, weighted_procrustes
-from .registry import SCORERS
+from diffreg_plugin._checks import check_int, check_positive
+from diffreg_plugin.api import MatchingCondition
+from diffreg_plugin.geometry import mutual_max_mask, weighted_procrustes
+from diffreg_plugin.registry import SCORERS
 
 __all__ = ["confidence_score", "rigid_inlier_score", "isometry_score"]
 

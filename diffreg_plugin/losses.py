@@ -13,8 +13,8 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from ._checks import check_mask, check_tensor
-from .registry import LOSSES
+from diffreg_plugin._checks import check_mask, check_tensor
+from diffreg_plugin.registry import LOSSES
 
 
 def _prepare(

@@ -31,7 +31,7 @@ from typing import Dict, List, Optional, Sequence, Tuple, Union
 import torch
 from torch import Tensor
 
-from ._checks import check_same_device, check_tensor
+from diffreg_plugin._checks import check_same_device, check_tensor
 
 __all__ = [
     "inlier_ratio",

@@ -23,8 +23,8 @@ from typing import NamedTuple, Optional
 import torch
 from torch import Tensor
 
-from ._checks import check_mask, check_same_device, check_tensor
-from ._numerics import autocast_off, compute_dtype
+from diffreg_plugin._checks import check_mask, check_same_device, check_tensor
+from diffreg_plugin._numerics import autocast_off, compute_dtype
 
 __all__ = [
     "LiftedPoints",

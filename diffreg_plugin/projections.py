@@ -25,9 +25,9 @@ from typing import NamedTuple, Optional, Union
 import torch
 from torch import Tensor
 
-from ._checks import check_finite, check_mask, check_tensor, is_tracing
-from ._numerics import autocast_off, compute_dtype
-from .registry import PROJECTIONS
+from diffreg_plugin._checks import check_finite, check_mask, check_tensor, is_tracing
+from diffreg_plugin._numerics import autocast_off, compute_dtype
+from diffreg_plugin.registry import PROJECTIONS
 
 __all__ = ["sinkhorn", "softmax", "dual_softmax"]
 

@@ -275,17 +275,10 @@ def _same_definition(old: Any, new: Any) -> bool:
 
 
 PROJECTIONS = Registry("projection", "diffreg_plugin.projections", ("diffreg_plugin.projections",))
-EMBEDDINGS = Registry(
-    "embedding",
-    "diffreg_plugin.embeddings",
-    (
-        "diffreg_plugin.embeddings",
-        "diffreg_plugin.embeddings2d",
-        "diffreg_plugin.embeddings3d",
-        "diffreg_plugin.embeddings2d3d",
-    ),
-)
-DENOISERS = Registry("denoiser", "diffreg_plugin.denoisers", ("diffreg_plugin.denoisers",))
+# Concrete embeddings live with their heads: importing the heads registers both.
+EMBEDDINGS = Registry("embedding", "diffreg_plugin.embeddings", ("diffreg_plugin.heads",))
+DENOISERS = Registry("denoiser", "diffreg_plugin.denoisers", ("diffreg_plugin.heads",))
+# The one reference from the core to adapters/: a module name, imported on the first look-up.
 ADAPTERS = Registry("adapter", "diffreg_plugin.adapters", ("diffreg_plugin.adapters",))
 LOSSES = Registry("loss", "diffreg_plugin.losses", ("diffreg_plugin.losses",))
 SCORERS = Registry("scorer", "diffreg_plugin.scorers", ("diffreg_plugin.hypotheses",))

@@ -28,7 +28,7 @@ from typing import Any, Optional, Union
 import torch
 from torch import Tensor, nn
 
-from diffreg_plugin.adapters.base import Adapter, TapData, resolve_submodule
+from diffreg_plugin.adapter import Adapter, TapData, resolve_submodule
 from diffreg_plugin.api import SampleOutput
 from diffreg_plugin.registry import ADAPTERS
 

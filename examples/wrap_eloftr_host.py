@@ -17,8 +17,8 @@ import torch
 import torch.nn.functional as F
 
 import diffreg_plugin as drp
-from diffreg_plugin.bench import data2d
-from diffreg_plugin.bench.eloftr_host import ELoFTRHost, ELoFTRHostLoss, spvs_coarse
+from diffreg_plugin.bench.data import images2d as data2d
+from diffreg_plugin.bench.hosts.eloftr import ELoFTRHost, ELoFTRHostLoss, spvs_coarse
 
 torch.set_num_threads(1)
 

@@ -16,9 +16,9 @@ import math
 from typing import Any, Optional
 
 import torch
-from diffreg_plugin.adapters.base import Adapter, TapData, bind_arguments
 from torch import Tensor, nn
 
+from diffreg_plugin.adapter import Adapter, TapData, bind_arguments
 from diffreg_plugin.api import MatchingCondition, MatchingMatrixDenoiser, Tokens
 
 IN_DIM = 8

@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from diffreg_plugin.bench.lepard_host import mutual_nn_matches, random_transform
+from diffreg_plugin.bench.hosts.lepard import mutual_nn_matches, random_transform
 
 
 class EasyDict(dict):

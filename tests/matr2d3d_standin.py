@@ -38,10 +38,10 @@ from typing import Any, Optional
 
 import torch
 import torch.nn.functional as F
-from diffreg_plugin.adapters.matr2d3d import patch_pixel_indices
+from diffreg_plugin.adapters.matr2d3d_geometry import patch_pixel_indices
 from torch import Tensor, nn
 
-from diffreg_plugin.bench.matr2d3d_host import (
+from diffreg_plugin.bench.hosts.matr2d3d import (
     back_project,
     circle_loss,
     create_meshgrid,

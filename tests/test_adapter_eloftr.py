@@ -415,11 +415,11 @@ def test_lightning_style_container_and_in_place_loss_errors():
 
 
 @pytest.mark.skipif(
-    importlib.util.find_spec("diffreg_plugin.denoisers.image2d") is None,
+    importlib.util.find_spec("diffreg_plugin.heads.image2d") is None,
     reason="the image2d head is not available",
 )
 def test_image2d_head_trains_and_refines():
-    import diffreg_plugin.denoisers.image2d  # noqa: F401 (registers "image2d")
+    import diffreg_plugin.heads.image2d  # noqa: F401 (registers "image2d")
 
     matcher, loss, config = make_host()
     torch.manual_seed(0)

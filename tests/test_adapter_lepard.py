@@ -7,7 +7,6 @@ import math
 
 import pytest
 import torch
-from diffreg_plugin.adapters.base import HostCheckError
 from diffreg_plugin.adapters.lepard import (
     LEPARD_MATCHING_PARAMS,
     LepardAdapter,
@@ -22,8 +21,9 @@ from lepard_standin import (  # tests/ is on sys.path (pytest rootdir-relative i
 )
 from torch import Tensor, nn
 
+from diffreg_plugin.adapter import HostCheckError
 from diffreg_plugin.api import create_denoiser
-from diffreg_plugin.bench.lepard_host import (
+from diffreg_plugin.bench.hosts.lepard import (
     LepardHost,
     LepardHostConfig,
     LepardHostLoss,
@@ -36,7 +36,7 @@ from diffreg_plugin.registry import ADAPTERS
 from diffreg_plugin.wrap import get_state, is_wrapped, pop_diffusion_loss, unwrap, wrap
 
 try:  # the 3D head is written in parallel; the generic head serves until it is there
-    import diffreg_plugin.denoisers.rigid3d  # noqa: F401
+    import diffreg_plugin.heads.points3d  # noqa: F401
 
     HEAD_NAME = "rigid3d"
 except ImportError:  # pragma: no cover - depends on the tree's state

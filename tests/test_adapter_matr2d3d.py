@@ -8,8 +8,8 @@ import diffreg_plugin.adapters.matr2d3d  # noqa: F401  (registers "matr2d3d")
 import pytest
 import torch
 from diffreg_plugin.adapters import HostCheckError
-from diffreg_plugin.adapters.matr2d3d import (
-    Matr2D3DAdapter,
+from diffreg_plugin.adapters.matr2d3d import Matr2D3DAdapter
+from diffreg_plugin.adapters.matr2d3d_geometry import (
     mutual_topk_mask,
     node_correspondence_matrix,
     patch_pixel_indices,
@@ -24,7 +24,7 @@ from diffreg_plugin import create_denoiser
 from diffreg_plugin.wrap import get_state, is_wrapped, pop_diffusion_loss, unwrap, wrap
 
 try:  # the cross2d3d head is written in parallel; fall back to the generic head without it
-    import diffreg_plugin.denoisers.cross2d3d  # noqa: F401
+    import diffreg_plugin.heads.cross2d3d  # noqa: F401
 
     HEAD = "cross2d3d"
 except ImportError:  # pragma: no cover

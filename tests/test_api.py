@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from diffreg_plugin.api import MatchingCondition, create_denoiser
-from diffreg_plugin.denoisers import GenericConfig
+from diffreg_plugin.heads import GenericConfig
 
 
 def small_head(**overrides):

@@ -7,7 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-from diffreg_plugin.bench import baselines3d, data3d
+from diffreg_plugin.bench.baselines import classical3d as baselines3d
+from diffreg_plugin.bench.data import pairs3d as data3d
 
 
 def _rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:

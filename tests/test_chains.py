@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from diffreg_plugin.bench import chains
+from diffreg_plugin.bench.runners import chains
 
 
 def test_variants_cover_every_chain_steps_and_a_warm_start():

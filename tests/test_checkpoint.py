@@ -9,7 +9,7 @@ import torch
 
 from diffreg_plugin import checkpoint, create_denoiser, unwrap, wrap
 from diffreg_plugin.api import MatchingCondition
-from diffreg_plugin.bench.lepard_host import LepardHost, LepardHostLoss, make_lepard_batch
+from diffreg_plugin.bench.hosts.lepard import LepardHost, LepardHostLoss, make_lepard_batch
 
 
 def _head(name: str = "rigid3d", seed: int = 0, **overrides):

@@ -117,7 +117,7 @@ def test_subcommand_options():
 
 @pytest.mark.parametrize(
     ("command", "module"),
-    [("bench-ops", "diffreg_plugin.bench.ops"), ("demo", "diffreg_plugin.bench.demo")],
+    [("bench-ops", "diffreg_plugin.bench.runners.ops"), ("demo", "diffreg_plugin.apps.demo")],
 )
 def test_subcommand_calls_lazy_main(command, module, monkeypatch, capsys):
     seen = []
@@ -140,7 +140,9 @@ def test_subcommand_calls_lazy_main(command, module, monkeypatch, capsys):
 
 
 def test_subcommand_module_missing(monkeypatch, capsys):
-    monkeypatch.setitem(sys.modules, "diffreg_plugin.bench.ops", None)  # import -> ModuleNotFound
+    monkeypatch.setitem(
+        sys.modules, "diffreg_plugin.bench.runners.ops", None
+    )  # import -> ModuleNotFound
     assert cli.main(["bench-ops"]) == 2
     assert "bench-ops is not available" in capsys.readouterr().err
 

@@ -12,10 +12,10 @@ import inspect
 
 import pytest
 import torch
-from diffreg_plugin.adapters.base import HostCheckError
 
 import diffreg_plugin as drp
 from diffreg_plugin import export as X
+from diffreg_plugin.adapter import HostCheckError
 from diffreg_plugin.checkpoint import load_head, save_head
 
 DENOISER_NAMES = drp.DENOISERS.names()

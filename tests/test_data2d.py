@@ -8,8 +8,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from diffreg_plugin.bench import baselines2d as BL
-from diffreg_plugin.bench import data2d as D
+from diffreg_plugin.bench.baselines import classical2d as BL
+from diffreg_plugin.bench.data import images2d as D
 from diffreg_plugin.metrics import homography_corner_error
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from diffreg_plugin.bench import data3d
+from diffreg_plugin.bench.data import pairs3d as data3d
 
 PROC = [f"procedural/{k:02d}" for k in (0, 3, 5, 7)]
 HAS_PYVISTA = importlib.util.find_spec("pyvista") is not None

@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 import diffreg_plugin as drp
-from diffreg_plugin.bench.lepard_host import (
+from diffreg_plugin.bench.hosts.lepard import (
     LepardHost,
     LepardHostLoss,
     make_lepard_batch,

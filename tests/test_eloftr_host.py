@@ -8,8 +8,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from diffreg_plugin.bench import data2d as D
-from diffreg_plugin.bench.eloftr_host import (
+from diffreg_plugin.bench.data import images2d as D
+from diffreg_plugin.bench.hosts.eloftr import (
     CoarseMatching,
     ELoFTRHost,
     ELoFTRHostConfig,
@@ -383,7 +383,7 @@ def test_reference_host_learns_real_homographies():
     AUC@3/5/10 = 0.33/0.47/0.64; SIFT + RANSAC on the same pairs 0.34/0.49/0.64).
     """
     pytest.importorskip("skimage")
-    from diffreg_plugin.bench.baselines2d import estimate_homography
+    from diffreg_plugin.bench.baselines.classical2d import estimate_homography
     from diffreg_plugin.metrics import homography_auc, homography_corner_error
 
     torch.manual_seed(0)

@@ -6,11 +6,11 @@ import pytest
 import torch
 from learning import loss_before_and_after
 
-import diffreg_plugin.denoisers.cross2d3d  # noqa: F401  (registers cross2d3d)
-import diffreg_plugin.embeddings2d3d  # noqa: F401  (registers the 2D-3D embeddings)
+import diffreg_plugin.heads.cross2d3d  # noqa: F401  (registers cross2d3d)
 from diffreg_plugin.api import MatchingCondition, Tokens, create_denoiser
-from diffreg_plugin.denoisers.cross2d3d import Cross2D3DConfig, Cross2D3DDenoiser
-from diffreg_plugin.embeddings2d3d import (
+from diffreg_plugin.heads.cross2d3d import (
+    Cross2D3DConfig,
+    Cross2D3DDenoiser,
     LiftedProcrustesFourierEmbedding,
     PnPFourierEmbedding,
     image_size,

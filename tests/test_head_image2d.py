@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-import diffreg_plugin.denoisers.image2d  # noqa: F401  (registers image2d / grid_warp)
+import diffreg_plugin.heads.image2d  # noqa: F401  (registers image2d / grid_warp)
 from diffreg_plugin.aggregated_attention import (
     AggregatedAttentionLayer,
     AggregatedTransformer,
@@ -16,9 +16,10 @@ from diffreg_plugin.aggregated_attention import (
 )
 from diffreg_plugin.api import MatchingCondition, create_denoiser
 from diffreg_plugin.attention import apply_rotary
-from diffreg_plugin.denoisers.image2d import Image2DConfig, Image2DDenoiser
 from diffreg_plugin.diffusion import q_sample
-from diffreg_plugin.embeddings2d import (
+from diffreg_plugin.heads.image2d import (
+    Image2DConfig,
+    Image2DDenoiser,
     backward_warp,
     expected_flow,
     grid_positions,

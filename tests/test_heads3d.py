@@ -8,17 +8,17 @@ import pytest
 import torch
 from learning import loss_before_and_after
 
-import diffreg_plugin.denoisers.rigid3d  # noqa: F401  (registers rigid3d / deformable3d)
-import diffreg_plugin.embeddings3d  # noqa: F401  (registers procrustes_rotary / flow_rotary)
+import diffreg_plugin.heads.points3d  # noqa: F401  (registers rigid3d / deformable3d)
 from diffreg_plugin.api import MatchingCondition, Tokens, create_denoiser
 from diffreg_plugin.attention import apply_rotary
-from diffreg_plugin.denoisers.rigid3d import (
+from diffreg_plugin.heads.points3d import (
     Deformable3DConfig,
     Deformable3DDenoiser,
+    FlowRotaryEmbedding,
+    ProcrustesRotaryEmbedding,
     Rigid3DConfig,
     Rigid3DDenoiser,
 )
-from diffreg_plugin.embeddings3d import FlowRotaryEmbedding, ProcrustesRotaryEmbedding
 from diffreg_plugin.positional import rope_2d, rotary_3d
 from diffreg_plugin.registry import DENOISERS, EMBEDDINGS
 

@@ -10,10 +10,10 @@ import pytest
 import torch
 
 from diffreg_plugin import cli
-from diffreg_plugin.bench import match2d
+from diffreg_plugin.apps import match as match2d
 
 PIL = pytest.importorskip("PIL.Image")
-D = pytest.importorskip("diffreg_plugin.bench.data2d")
+D = pytest.importorskip("diffreg_plugin.bench.data.images2d")
 pytest.importorskip("skimage")
 pytest.importorskip("matplotlib")
 

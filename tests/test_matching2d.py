@@ -11,7 +11,7 @@ import torch
 
 import diffreg_plugin as drp
 from diffreg_plugin import metrics
-from diffreg_plugin.bench import matching2d as M
+from diffreg_plugin.bench.runners import matching2d as M
 
 pytest.importorskip("skimage")
 pytest.importorskip("kornia")

@@ -7,12 +7,12 @@ import copy
 import diffreg_plugin.adapters.matr2d3d  # noqa: F401  (registers "matr2d3d")
 import pytest
 import torch
-from diffreg_plugin.adapters.matr2d3d import patch_pixel_indices, select_correspondences
+from diffreg_plugin.adapters.matr2d3d_geometry import patch_pixel_indices, select_correspondences
 from matr2d3d_standin import SuperPointMatchingMutualTopk as RealMatcher
 from torch import Tensor
 
 from diffreg_plugin import create_denoiser
-from diffreg_plugin.bench.matr2d3d_host import (
+from diffreg_plugin.bench.hosts.matr2d3d import (
     Matr2D3DHost,
     Matr2D3DHostConfig,
     Matr2D3DHostLoss,
@@ -28,7 +28,7 @@ from diffreg_plugin.bench.matr2d3d_host import (
 from diffreg_plugin.wrap import get_state, wrap
 
 try:
-    import diffreg_plugin.denoisers.cross2d3d  # noqa: F401
+    import diffreg_plugin.heads.cross2d3d  # noqa: F401
 
     HEAD = "cross2d3d"
 except ImportError:  # pragma: no cover

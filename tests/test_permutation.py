@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from diffreg_plugin.bench import permutation
+from diffreg_plugin.bench.data import permutation
 
 
 def test_generic_head_learns_and_sampling_beats_the_undenoised_input():

@@ -11,8 +11,8 @@ import torch
 pytest.importorskip("skimage")
 pytest.importorskip("scipy")
 
-from diffreg_plugin.bench import data2d  # noqa: E402
-from diffreg_plugin.bench import registration2d3d as R  # noqa: E402
+from diffreg_plugin.bench.data import images2d as data2d  # noqa: E402
+from diffreg_plugin.bench.runners import registration2d3d as R  # noqa: E402
 
 
 @pytest.fixture(scope="module")

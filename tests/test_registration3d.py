@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from diffreg_plugin import cli
-from diffreg_plugin.bench import data3d
-from diffreg_plugin.bench import registration3d as r3d
-from diffreg_plugin.bench.lepard_host import make_lepard_batch
+from diffreg_plugin import cli, geometry
+from diffreg_plugin.apps import register as register_app
+from diffreg_plugin.bench.data import pairs3d as data3d
+from diffreg_plugin.bench.hosts.lepard import make_lepard_batch
+from diffreg_plugin.bench.runners import registration3d as r3d
 
 # The tiniest benchmark: seconds per task.
 TINY = dict(
@@ -121,17 +122,19 @@ def test_ransac_procrustes_recovers_pose_among_outliers():
     R, t = _rotation(40.0), torch.tensor([0.2, -0.1, 0.3], dtype=torch.float64)
     tgt = src @ R.T + t
     tgt[30:] = torch.rand(30, 3, generator=g, dtype=torch.float64)  # half outliers
-    R_est, t_est, inliers = r3d.ransac_procrustes(src, tgt, iterations=300, tau=0.02, generator=g)
+    R_est, t_est, inliers = geometry.ransac_procrustes(
+        src, tgt, iterations=300, tau=0.02, generator=g
+    )
     torch.testing.assert_close(R_est, R, atol=1e-6, rtol=0)
     torch.testing.assert_close(t_est, t, atol=1e-6, rtol=0)
     assert bool(inliers[:30].all()) and int(inliers[30:].sum()) <= 2
     for k in (0, 2):
-        R0, t0, none = r3d.ransac_procrustes(src[:k], tgt[:k])
+        R0, t0, none = geometry.ransac_procrustes(src[:k], tgt[:k])
         assert torch.equal(R0, torch.eye(3, dtype=torch.float64)) and not none.any()
         assert bool(torch.isfinite(t0).all())
     # identical points: every triplet is degenerate, no pose
     same = torch.zeros(5, 3, dtype=torch.float64)
-    R1, _, none = r3d.ransac_procrustes(same, same + 1)
+    R1, _, none = geometry.ransac_procrustes(same, same + 1)
     assert torch.equal(R1, torch.eye(3, dtype=torch.float64)) and not none.any()
 
 
@@ -140,13 +143,13 @@ def test_interpolate_flow():
     anchors = torch.rand(10, 3, generator=g, dtype=torch.float64)
     shift = torch.tensor([0.1, 0.0, -0.2], dtype=torch.float64)
     query = torch.rand(7, 3, generator=g, dtype=torch.float64)
-    torch.testing.assert_close(r3d.interpolate_flow(anchors, anchors + shift, query),
+    torch.testing.assert_close(geometry.interpolate_flow(anchors, anchors + shift, query),
                                shift.expand(7, 3))  # fmt: skip
     # a query on an anchor takes that anchor's flow
     moved = anchors + torch.rand(10, 3, generator=g, dtype=torch.float64)
-    flow = r3d.interpolate_flow(anchors, moved, anchors[:3])
+    flow = geometry.interpolate_flow(anchors, moved, anchors[:3])
     torch.testing.assert_close(flow, (moved - anchors)[:3], atol=1e-8, rtol=0)
-    assert torch.equal(r3d.interpolate_flow(anchors[:0], anchors[:0], query), torch.zeros(7, 3,
+    assert torch.equal(geometry.interpolate_flow(anchors[:0], anchors[:0], query), torch.zeros(7, 3,
                        dtype=torch.float64))  # fmt: skip
 
 
@@ -177,8 +180,8 @@ def test_collate_equals_one_batch_of_all_pairs():
 
 # ----- the demo and `diffreg register` (shipped weights) ---------------------------------------
 needs_weights = pytest.mark.skipif(
-    not all(r3d.shipped_weights(t).is_file() for t in r3d.TASKS),
-    reason="shipped weights missing (python -m diffreg_plugin.bench.train_demo_weights)",
+    not all(register_app.shipped_weights(t).is_file() for t in r3d.TASKS),
+    reason="shipped weights missing (python -m diffreg_plugin.bench.runners.train_demo_weights)",
 )
 
 
@@ -277,9 +280,9 @@ def test_register_bad_inputs_give_clear_errors_or_documented_results(tmp_path, c
     assert np.isfinite(saved["transform"]).all() and np.isfinite(saved["score"]).all()
     # the library call names the argument
     with pytest.raises(ValueError, match="src: expected points of shape"):
-        r3d.register_clouds(np.zeros((5, 2)), pair.tgt)
+        register_app.register_clouds(np.zeros((5, 2)), pair.tgt)
     with pytest.raises(ValueError, match="out: expected a .npz or .txt"):
-        r3d.write_registration({"message": "", "valid": False}, tmp_path / "x.csv")
+        register_app.write_registration({"message": "", "valid": False}, tmp_path / "x.csv")
 
 
 def test_cli_bench_dispatch_and_options(monkeypatch, tmp_path, capsys):
@@ -299,7 +302,7 @@ def test_cli_bench_dispatch_and_options(monkeypatch, tmp_path, capsys):
     monkeypatch.setattr(r3d, "run", fake_run)
     assert cli.main(["bench", "nonrigid3d", "--quick", "--out", str(tmp_path)]) == 0
     assert seen["task"] == "nonrigid3d" and seen["quick"] and seen["seeds"] is None
-    from diffreg_plugin.bench import permutation
+    from diffreg_plugin.bench.data import permutation
 
     fake = {"losses": [1.0, 0.5], "train_seconds": 0.1, "train_steps": 2,
             "rows": {"chance": {"accuracy": 0.1, "ms_per_item": 0.0}}}  # fmt: skip

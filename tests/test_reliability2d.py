@@ -19,7 +19,7 @@ from torch import Tensor
 
 import diffreg_plugin as drp
 from diffreg_plugin.api import MatchingCondition
-from diffreg_plugin.bench.eloftr_host import ELoFTRHost, match_pair, pad_to_multiple
+from diffreg_plugin.bench.hosts.eloftr import ELoFTRHost, match_pair, pad_to_multiple
 
 TINY = dict(backbone="tiny", d_model=32, n_heads=2, n_layers=2, fine_dim=16, fine_heads=2,
             fine_layers=1, fine_window=5, train_pad_num_gt_min=8)  # fmt: skip
@@ -445,7 +445,7 @@ def test_image2d_float64_features_with_a_float32_head(head):
 
 
 def test_host_condition_renames_only_the_mapped_fields():
-    from diffreg_plugin.adapters.base import host_condition
+    from diffreg_plugin.adapter import host_condition
 
     names = {"feats0": ("feat_c0", "a hint")}
     nan = torch.full((1, 4, 8), float("nan"))

@@ -318,7 +318,7 @@ def test_more_steps_help_on_the_permutation_problem():
     """The generic head on the synthetic permutation problem: with the default chain (hard
     estimates, fresh noise) 4 and 10 steps beat 1 step; with soft DDIM updates they do not
     (measured 0.770 / 0.786 / 0.789 against 0.770 / 0.761 / 0.758 over two seeds)."""
-    from diffreg_plugin.bench import permutation as P
+    from diffreg_plugin.bench.data import permutation as P
 
     torch.manual_seed(0)
     problem = P.PermutationProblem()

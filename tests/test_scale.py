@@ -21,7 +21,7 @@ import diffreg_plugin as drp
 import diffreg_plugin.projections as P
 from diffreg_plugin import cli
 from diffreg_plugin.api import MatchingCondition, create_denoiser
-from diffreg_plugin.bench import scale
+from diffreg_plugin.bench.runners import scale
 from diffreg_plugin.diffusion import DDIMSampler, NoiseSchedule, q_sample, sample_noise
 from diffreg_plugin.projections import dual_softmax, sinkhorn, softmax
 
@@ -451,7 +451,7 @@ def _reference_read(x, ab, mask0, mask1):
 
 def _reference_moments(p, hw0, hw1, eps=1e-6):
     """Forward and backward mean positions and masses with one reduction per quantity."""
-    from diffreg_plugin import embeddings2d as E
+    from diffreg_plugin.heads import image2d as E
 
     pos0, pos1 = E.grid_positions(hw0, dtype=p.dtype), E.grid_positions(hw1, dtype=p.dtype)
     mass0, mass1 = p.sum(2), p.sum(1)
@@ -462,7 +462,7 @@ def _reference_moments(p, hw0, hw1, eps=1e-6):
 
 @pytest.mark.parametrize("masked", [False, True])
 def test_image2d_matrix_passes_equal_the_plain_formulas(masked):
-    from diffreg_plugin import embeddings2d as E
+    from diffreg_plugin.heads import image2d as E
 
     h0, w0, h1, w1 = 4, 5, 3, 6
     M, N = h0 * w0, h1 * w1
@@ -486,7 +486,7 @@ def test_image2d_matrix_passes_equal_the_plain_formulas(masked):
 
 
 def test_noise_aware_read_keeps_its_input_and_its_gradient():
-    from diffreg_plugin import embeddings2d as E
+    from diffreg_plugin.heads import image2d as E
 
     x = torch.randn(1, 6, 5, generator=_gen(3), dtype=torch.float64, requires_grad=True)
     ab = torch.tensor([0.7], dtype=torch.float64)

@@ -52,7 +52,7 @@ def bar_chart(result: Dict[str, Any], path: Path) -> Path:
     Returns:
         ``path``.
     """
-    from .registration3d import ROWS, metric_columns
+    from diffreg_plugin.bench.runners.registration3d import ROWS, metric_columns
 
     main = metric_columns(result["task"])[0]
     sets = list(result["sets"])

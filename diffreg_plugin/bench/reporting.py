@@ -1,11 +1,11 @@
-"""Progress lines and JSON conversion shared by the benchmark runners."""
+"""Progress lines, JSON conversion, paired bootstrap and tables shared by the benchmark runners."""
 
 from __future__ import annotations
 
 import math
 import sys
 import time
-from typing import Any, Callable, Dict, Mapping, Optional
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -98,3 +98,55 @@ def paired_bootstrap(
     alpha = (1.0 - level) / 2
     lo, hi = np.quantile(diffs, [alpha, 1.0 - alpha])
     return {"delta": delta, "lo": float(lo), "hi": float(hi), "p_le_0": float((diffs <= 0).mean())}
+
+
+# ----- tables -------------------------------------------------------------------------------------
+def summarize_seeds(
+    per_seed: Sequence[Mapping[str, Optional[float]]], columns: Optional[Sequence[str]] = None
+) -> Dict[str, Dict[str, Any]]:
+    """Mean and sample standard deviation over seeds of each metric.
+
+    A None or NaN entry is undefined (e.g. a rotation error on a set where nothing registered)
+    and left out; an infinite entry is a failure (e.g. the error of a pose that could not be
+    estimated), left out of the mean and counted in ``failures``.
+
+    Args:
+        per_seed: one ``{metric: value}`` per seed.
+        columns: the metrics to summarise; None = the keys of the first seed.
+
+    Returns:
+        ``{"mean": ..., "spread": ..., "failures": ...}``, each ``{metric: value}``. The mean is
+        None when no seed has a defined value and inf when every defined one failed; the spread
+        is None with fewer than two finite values.
+    """
+    columns = list(per_seed[0]) if columns is None else list(columns)
+    mean: Dict[str, Any] = {}
+    spread: Dict[str, Any] = {}
+    failures: Dict[str, int] = {}
+    for c in columns:
+        defined = [float(s[c]) for s in per_seed if s[c] is not None and not math.isnan(s[c])]
+        finite = [v for v in defined if math.isfinite(v)]
+        failures[c] = len(defined) - len(finite)
+        mean[c] = float(np.mean(finite)) if finite else (math.inf if defined else None)
+        spread[c] = float(np.std(finite, ddof=1)) if len(finite) > 1 else None
+    return {"mean": mean, "spread": spread, "failures": failures}
+
+
+def format_cell(value: Optional[float], spread: Optional[float], digits: int = 3) -> str:
+    """``mean±spread`` with ``digits`` decimals; "n/a" for None or NaN, "fail" for inf."""
+    if value is None or math.isnan(value):
+        return "n/a"
+    if math.isinf(value):
+        return "fail"
+    text = f"{value:.{digits}f}"
+    return text + f"±{spread:.{digits}f}" if spread is not None else text
+
+
+def format_grid(head: Sequence[str], cells: Sequence[Sequence[str]]) -> List[str]:
+    """A plain-text table: the first column left-aligned, the others right-aligned."""
+    widths = [max(len(row[k]) for row in [head, *cells]) for k in range(len(head))]
+    lines = []
+    for row in [head, ["-" * w for w in widths], *cells]:
+        lines.append("  ".join(x.ljust(w) if k == 0 else x.rjust(w)
+                               for k, (x, w) in enumerate(zip(row, widths))))  # fmt: skip
+    return lines

@@ -128,7 +128,7 @@ def _spatial():
         import scipy.spatial
     except ImportError as err:
         raise ImportError(
-            "diffreg_plugin.bench.data3d needs scipy: install the 'bench3d' extra "
+            "diffreg_plugin.bench.data.pairs3d needs scipy: install the 'bench3d' extra "
             f"(pip install 'diffreg-plugin[bench3d]') or pip install scipy ({err})"
         ) from err
     return scipy.spatial

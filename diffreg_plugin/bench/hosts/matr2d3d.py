@@ -21,7 +21,7 @@ adapter attaches to it exactly as to 2D3D-MATR::
    input, the stride-2 map is projected and upsampled to full resolution for the fine stage.
    ``pcd_backbone`` (:class:`PointEncoder`, ``forward(feats, data_dict)``): the kNN
    PointNet-style encoder of the Lepard reference host
-   (:class:`~diffreg_plugin.bench.lepard_host.PointEncoder`), once at the superpoints
+   (:class:`~diffreg_plugin.bench.hosts.lepard.PointEncoder`), once at the superpoints
    (``data_dict['points'][-1]``) and once at every fine point.
 3. ``transformer`` (:class:`FusionTransformer`, the signature of 2D3D-MATR's
    ``CrossModalFusionModule``): the coarse image map resized to ``img_grid``, NeRF-style Fourier
@@ -67,16 +67,16 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from diffreg_plugin._checks import check_tensor
-from diffreg_plugin.adapters.matr2d3d import (
+from diffreg_plugin.adapters.matr2d3d_geometry import (
     depth_to_metres,
     mutual_topk_mask,
     patch_pixel_indices,
     superpixel_grids,
 )
 from diffreg_plugin.attention import InterleavedTransformer
-from diffreg_plugin.bench.eloftr_host import TinyCNN, timm_body
-from diffreg_plugin.bench.lepard_host import PointEncoder as _KnnPointEncoder
-from diffreg_plugin.bench.lepard_host import farthest_point_sampling
+from diffreg_plugin.bench.hosts.eloftr import TinyCNN, timm_body
+from diffreg_plugin.bench.hosts.lepard import PointEncoder as _KnnPointEncoder
+from diffreg_plugin.bench.hosts.lepard import farthest_point_sampling
 from diffreg_plugin.config import Config
 
 __all__ = [
@@ -438,7 +438,7 @@ class PointEncoder(nn.Module):
     """2D3D-MATR's ``pcd_backbone`` interface: ``forward(feats, data_dict) -> [fine, coarse]``.
 
     Superpoints (``data_dict['points'][-1]``): the kNN PointNet-style encoder of the Lepard
-    reference host (:class:`~diffreg_plugin.bench.lepard_host.PointEncoder`, ``knn`` neighbours
+    reference host (:class:`~diffreg_plugin.bench.hosts.lepard.PointEncoder`, ``knn`` neighbours
     among the fine points, rotation-invariant "ppf" or "xyz" inputs). Fine points
     (``data_dict['points'][0]``): a lighter PointNet over each point's ``fine_knn`` nearest
     neighbours (offsets scaled by the cloud's mean neighbour distance, and their lengths; shared
@@ -1119,7 +1119,7 @@ def make_synthetic_scene(
         ``image`` (H, W) in [0, 1], ``depth`` (H, W) metres, ``intrinsics`` (3, 3),
         ``points`` (num_points, 3), ``transform`` (4, 4).
     """
-    from diffreg_plugin.bench.lepard_host import random_transform
+    from diffreg_plugin.bench.hosts.lepard import random_transform
 
     if not 0.0 < keep_fraction <= 1.0 or margin < 0:
         raise ValueError("keep_fraction must lie in (0, 1] and margin must be >= 0")

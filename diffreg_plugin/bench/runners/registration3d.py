@@ -7,7 +7,7 @@ training budget and seeds for every learned row:
 =====================  ==================================================================
 row                    what it is
 =====================  ==================================================================
-host alone             :class:`~diffreg_plugin.bench.lepard_host.LepardHost` trained with
+host alone             :class:`~diffreg_plugin.bench.hosts.lepard.LepardHost` trained with
                        its own loss only
 Diff-Reg(backbone)     the same host (same initial weights, same batches) trained jointly
                        with the diffusion head (``wrap(host, "lepard", head,
@@ -24,7 +24,7 @@ Diff-Reg(warm ...)     the head warm-started from the host's own matrix noised t
 classical baseline     rigid: FPFH + RANSAC + ICP (Open3D); non-rigid: CPD (pycpd)
 =====================  ==================================================================
 
-Data (:mod:`~diffreg_plugin.bench.data3d`): shapes split by mesh (no test shape is seen in
+Data (:mod:`~diffreg_plugin.bench.data.pairs3d`): shapes split by mesh (no test shape is seen in
 training; near-symmetric shapes are left out); every length is in object diameters (= 1). The
 training pairs and the test pairs are fixed by ``data_seed``; the seeds vary the initial
 weights, the batch order and the diffusion noise (host alone and joint training of one seed
@@ -79,15 +79,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .. import metrics
-from ..api import MatchingMatrixDenoiser, create_denoiser
-from ..config import Config
-from ..geometry import extract_matches, weighted_procrustes
-from ..wrap import unwrap, wrap
-from . import data3d
-from .lepard_host import LepardHost, LepardHostLoss, make_lepard_batch
-from .reporting import Progress, jsonable, paired_bootstrap
-from .training import warmup_cosine
+from diffreg_plugin import metrics
+from diffreg_plugin.api import MatchingMatrixDenoiser, create_denoiser
+from diffreg_plugin.bench.data import pairs3d as data3d
+from diffreg_plugin.bench.hosts.lepard import LepardHost, LepardHostLoss, make_lepard_batch
+from diffreg_plugin.bench.reporting import Progress, jsonable, paired_bootstrap
+from diffreg_plugin.bench.training import warmup_cosine
+from diffreg_plugin.config import Config
+from diffreg_plugin.geometry import extract_matches, icp_refine, interpolate_flow, ransac_procrustes
+from diffreg_plugin.wrap import unwrap, wrap
 
 __all__ = [
     "ORDERING",
@@ -98,12 +98,10 @@ __all__ = [
     "build_host",
     "collate",
     "format_table",
-    "interpolate_flow",
     "lepard_batch",
     "main",
     "make_test_sets",
     "make_train_pairs",
-    "ransac_procrustes",
     "read_matches",
     "run",
     "thresholds",
@@ -422,129 +420,6 @@ def read_matches(conf: Tensor, data: dict, threshold: float) -> Tuple[Tensor, Te
     return src, tgt, torch.stack([m.i, m.j], 1)
 
 
-def ransac_procrustes(
-    src: Tensor,
-    tgt: Tensor,
-    *,
-    iterations: int = 1000,
-    tau: float = 0.08,
-    refine: int = 3,
-    generator: Optional[torch.Generator] = None,
-) -> Tuple[Tensor, Tensor, Tensor]:
-    """A rigid pose from putative correspondences: RANSAC over 3-point Procrustes hypotheses.
-
-    ``iterations`` triplets are drawn at once and solved in one batched
-    :func:`~diffreg_plugin.geometry.weighted_procrustes` call; the hypothesis with the most
-    correspondences within ``tau`` wins (degenerate triplets count none), then its inliers are
-    refitted ``refine`` times (inliers recomputed after each fit).
-
-    Args:
-        src: (K, 3) source points of the correspondences.
-        tgt: (K, 3) target points.
-        iterations: number of hypotheses (>= 1).
-        tau: inlier distance, unit of the points.
-        refine: refits on the inliers.
-        generator: random generator of the triplets (CPU).
-
-    Returns:
-        (R (3, 3), t (3,), inliers (K,) bool) with ``tgt ~= src @ R.T + t``. With fewer than 3
-        correspondences (or only degenerate triplets) R is the identity and t the centroid
-        difference (0 for none), and ``inliers`` is all False: no pose was determined.
-    """
-    src, tgt = src.detach().double(), tgt.detach().double()
-    K = src.shape[0]
-    eye = torch.eye(3, dtype=torch.float64)
-    none = torch.zeros(K, dtype=torch.bool)
-    if K < 3:
-        t = tgt.mean(0) - src.mean(0) if K else torch.zeros(3, dtype=torch.float64)
-        return eye, t, none
-    idx = torch.randint(0, K, (iterations, 3), generator=generator)
-    fit = weighted_procrustes(src[idx], tgt[idx])
-    pred = src[None] @ fit.R.transpose(1, 2) + fit.t[:, None, :]  # (H, K, 3)
-    close = (pred - tgt[None]).norm(dim=-1) < tau
-    repeated = (idx[:, 0] == idx[:, 1]) | (idx[:, 0] == idx[:, 2]) | (idx[:, 1] == idx[:, 2])
-    count = close.sum(1).masked_fill(fit.degenerate | repeated, -1)
-    best = int(count.argmax())
-    if int(count[best]) < 3:
-        return eye, tgt.mean(0) - src.mean(0), none
-    R, t, inliers = fit.R[best], fit.t[best], close[best]
-    for _ in range(refine):
-        again = weighted_procrustes(src[None], tgt[None], mask=inliers[None])
-        if bool(again.degenerate[0]):
-            break
-        R, t = again.R[0], again.t[0]
-        new = (src @ R.T + t - tgt).norm(dim=-1) < tau
-        if int(new.sum()) < 3 or torch.equal(new, inliers):
-            break
-        inliers = new
-    return R, t, inliers
-
-
-def icp_refine(
-    src: Tensor,
-    tgt: Tensor,
-    R: Tensor,
-    t: Tensor,
-    *,
-    iterations: int = 30,
-    max_distance: float = 0.05,
-) -> Tuple[Tensor, Tensor, float]:
-    """Point-to-point ICP from an initial pose (nearest neighbours within ``max_distance``).
-
-    Used by ``diffreg register`` after RANSAC (the benchmark's learned rows report the RANSAC
-    pose itself).
-
-    Args:
-        src: (P, 3) source cloud. tgt: (Q, 3) target cloud.
-        R: (3, 3), t: (3,): the initial pose, ``tgt ~= src @ R.T + t``.
-        iterations: most ICP iterations.
-        max_distance: correspondence distance, unit of the points.
-
-    Returns:
-        (R, t, overlap): the refined pose (the initial one when fewer than 3 points are ever
-        within ``max_distance``) and the fraction of source points within it at the end.
-    """
-    src, tgt = src.detach().double(), tgt.detach().double()
-    R, t = R.detach().double(), t.detach().double()
-    fraction = 0.0
-    for _ in range(iterations):
-        d, j = torch.cdist(src @ R.T + t, tgt).min(1)
-        keep = d < max_distance
-        fraction = float(keep.double().mean())
-        if int(keep.sum()) < 3:
-            break
-        fit = weighted_procrustes(src[keep][None], tgt[j[keep]][None])
-        if bool(fit.degenerate[0]):
-            break
-        step = (fit.R[0] - R).abs().max() + (fit.t[0] - t).abs().max()
-        R, t = fit.R[0], fit.t[0]
-        if float(step) < 1e-7:
-            break
-    return R, t, fraction
-
-
-def interpolate_flow(anchor_src: Tensor, anchor_tgt: Tensor, query: Tensor, k: int = 3) -> Tensor:
-    """Flow at ``query`` points blended from matched anchors (inverse distance, k nearest).
-
-    Args:
-        anchor_src: (A, 3) matched source points. anchor_tgt: (A, 3) their matched targets.
-        query: (Q, 3) source points to move.
-        k: anchors blended per query point.
-
-    Returns:
-        (Q, 3) float64 flow; zeros when there is no anchor (nothing is known: no motion).
-    """
-    query = query.detach().double()
-    if anchor_src.shape[0] == 0:
-        return torch.zeros_like(query)
-    a = anchor_src.detach().double()
-    flow = anchor_tgt.detach().double() - a
-    d = torch.cdist(query, a, compute_mode="donot_use_mm_for_euclid_dist")
-    d_k, idx = d.topk(min(k, a.shape[0]), dim=1, largest=False)
-    w = 1.0 / d_k.clamp_min(1e-10)
-    return (w[..., None] * flow[idx]).sum(1) / w.sum(1, keepdim=True)
-
-
 # ----- per-pair evaluation ----------------------------------------------------------------------
 def _rigid_pair_metrics(
     pair: Any, src_c: Tensor, tgt_c: Tensor, R: Tensor, t: Tensor, has_matches: bool
@@ -645,7 +520,7 @@ def _evaluate_baseline(
     task: str, pairs: Sequence[Any], batches: Sequence[dict], cfg: Registration3DConfig,
     seed: int, tick: Callable[[], None],
 ) -> List[Dict[str, Any]]:  # fmt: skip
-    from . import baselines3d
+    from diffreg_plugin.bench.baselines import classical3d as baselines3d
 
     rows = []
     for pair, batch in zip(pairs, batches):
@@ -871,7 +746,7 @@ def run(
             the setting alone. The tensors are small: on a shared 2-core machine a second
             thread mostly waits (a quick run took 9 times longer with 2 threads than with 1).
         save_models: a folder: save the first seed's models there as ``<task>.pt`` (the
-            format of :mod:`~diffreg_plugin.bench.train_demo_weights`, which writes the same
+            format of :mod:`~diffreg_plugin.bench.runners.train_demo_weights`, which writes the same
             file for the same config and seed).
         **overrides: fields of :class:`Registration3DConfig` (e.g. ``iterations=60``).
 
@@ -931,7 +806,7 @@ def _run(
                                                             progress)  # fmt: skip
         training.append(record)
         if save_models is not None and seed == seeds[0]:
-            from .train_demo_weights import save_trained
+            from diffreg_plugin.bench.runners.train_demo_weights import save_trained
 
             models = (host_alone, joint_host, head)
             save_trained(task, cfg, seed, models, record, Path(save_models),
@@ -1102,7 +977,7 @@ def write_outputs(
     paths["json"].write_text(json.dumps(jsonable(result), indent=1))
     if figure:
         try:
-            from . import figures
+            from diffreg_plugin.bench import figures
 
             paths["png"] = figures.bar_chart(result, out / f"{stem}.png")
         except ImportError as err:
@@ -1122,244 +997,3 @@ def main(args: Any) -> int:
         progress=not getattr(args, "no_progress", False),
         save_models=getattr(args, "save_models", None), **overrides)  # fmt: skip
     return 0
-
-
-# ----- registering the user's own clouds --------------------------------------------------------
-#: Fewest distinct points per cloud that ``register`` accepts (fewer give too few superpoints).
-MIN_POINTS = 16
-
-WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
-
-
-def shipped_weights(task: str) -> Path:
-    """Path of the shipped demo weights of ``task`` (``rigid3d`` or ``nonrigid3d``)."""
-    if task not in TASKS:
-        raise ValueError(f"task: expected one of {sorted(TASKS)}, got {task!r}")
-    return WEIGHTS_DIR / f"{task}.pt"
-
-
-def load_pipeline(
-    task: str, checkpoint_path: Optional[Path] = None
-) -> Tuple[Dict[str, torch.nn.Module], Registration3DConfig, Dict[str, Any]]:
-    """The modules, benchmark config and metadata of a checkpoint (default: the shipped one).
-
-    The file must hold a ``"host"`` and a ``"head"`` (``checkpoint.save_host_and_head`` or
-    ``save_modules``); the shipped files also hold ``"host_alone"``. The config is read from
-    the metadata key ``"config"`` when present (else the full-mode defaults with the host's
-    width).
-    """
-    from ..checkpoint import load_modules
-
-    path = Path(checkpoint_path) if checkpoint_path is not None else shipped_weights(task)
-    if checkpoint_path is None and not path.is_file():
-        raise ValueError(
-            f"no shipped weights at {path}; train them with "
-            "python -m diffreg_plugin.bench.train_demo_weights, or pass --checkpoint"
-        )
-    modules, metadata = load_modules(path, map_location="cpu")
-    for key in ("host", "head"):
-        if key not in modules:
-            raise ValueError(f"{path}: needs modules 'host' and 'head', found {sorted(modules)}")
-    if "config" in metadata:
-        cfg = Registration3DConfig.from_dict(
-            {k: tuple(v) if isinstance(v, list) else v for k, v in metadata["config"].items()}
-        )
-    else:
-        cfg = make_config(d_model=int(modules["host"].config.d_model))
-    return modules, cfg, metadata
-
-
-def _prepare_cloud(name: str, points: np.ndarray) -> np.ndarray:
-    pts = np.asarray(points, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise ValueError(f"{name}: expected points of shape (P, 3), got {pts.shape}")
-    if not np.isfinite(pts).all():
-        raise ValueError(f"{name}: contains NaN or Inf coordinates")
-    distinct = len(np.unique(pts, axis=0)) if len(pts) else 0
-    if distinct <= 1 and len(pts) > 1:
-        raise ValueError(f"{name}: all {len(pts)} points are identical; nothing to register")
-    if distinct < MIN_POINTS:
-        raise ValueError(
-            f"{name}: {distinct} distinct point(s); registration needs at least {MIN_POINTS}"
-        )
-    return pts
-
-
-def register_clouds(
-    src: np.ndarray,
-    tgt: np.ndarray,
-    *,
-    nonrigid: bool = False,
-    checkpoint_path: Optional[Path] = None,
-    steps: Optional[int] = None,
-    warm: bool = False,
-    refine: bool = True,
-    seed: int = 0,
-) -> Dict[str, Any]:
-    """Register two clouds with the shipped (or a given) host + Diff-Reg head.
-
-    Both clouds are centred on their own centroid and divided by one common scale, the larger
-    of their two diameters (the shipped weights were trained on views of objects of diameter 1:
-    two partial views of one object, rotations up to 60 degrees rigid / 30 degrees non-rigid,
-    any translation). Clouds larger than the trained ``points`` are subsampled (seeded) for
-    matching; the flow is returned for every source point. The result is in the clouds' own
-    unit.
-
-    Args:
-        src: (P, 3) source points. tgt: (Q, 3) target points.
-        nonrigid: estimate a per-point flow instead of one rigid transform.
-        checkpoint_path: a checkpoint with "host" and "head"; None = the shipped weights.
-        steps: sampling steps (default: the config's ``steps``; with ``warm`` its warm steps).
-        warm: warm-start from the host's own matrix (``warm_start_t``) instead of pure noise.
-        refine: rigid: refine the RANSAC pose with point-to-point ICP (:func:`icp_refine`).
-        seed: seed of the subsampling, the sampling noise and RANSAC.
-
-    Returns:
-        dict with ``valid`` (bool: a transform / flow was determined), ``message``,
-        ``src_corr`` (K, 3), ``tgt_corr`` (K, 3), ``score`` (K,) (the matrix entries), and for
-        rigid ``transform`` (4, 4) (``tgt ~= src @ R.T + t``), ``inlier`` (K,) bool, for
-        non-rigid ``flow`` (P, 3) (``src + flow`` is each point's place in the target).
-        ``valid`` is False (transform identity, flow 0) when fewer than 3 correspondences
-        (rigid: fewer than 3 RANSAC inliers; non-rigid: none) are found, e.g. for clouds that
-        do not overlap.
-
-    Raises:
-        ValueError: naming the cloud: NaN or Inf, fewer than :data:`MIN_POINTS` distinct
-            points, all points identical; or an unusable checkpoint.
-    """
-    src = _prepare_cloud("src", src)
-    tgt = _prepare_cloud("tgt", tgt)
-    task = "nonrigid3d" if nonrigid else "rigid3d"
-    modules, cfg, _ = load_pipeline(task, checkpoint_path)
-    host, head = modules["host"], modules["head"]
-    c_src, c_tgt = src.mean(0), tgt.mean(0)
-    diam = [data3d.normalize_unit_diameter(p)[2] for p in (src, tgt)]
-    scale = max(diam)
-    note = ""
-    if min(diam) < scale / 3:
-        note = (
-            f"the clouds' sizes differ {scale / min(diam):.1f}-fold (diameters {diam[0]:.4g}, "
-            f"{diam[1]:.4g}); the weights expect two views of one object at one scale"
-        )
-    rng = np.random.default_rng(seed)
-    s_n, t_n = (src - c_src) / scale, (tgt - c_tgt) / scale
-    sub_s = s_n[rng.choice(len(s_n), cfg.points, replace=False)] if len(s_n) > cfg.points else s_n
-    sub_t = t_n[rng.choice(len(t_n), cfg.points, replace=False)] if len(t_n) > cfg.points else t_n
-    data = make_lepard_batch(
-        [torch.from_numpy(sub_s).float()], [torch.from_numpy(sub_t).float()],
-        num_superpoints=cfg.superpoints,
-    )  # fmt: skip
-    k = steps if steps is not None else (cfg.warm_steps if warm else cfg.steps)
-    kwargs = {"init": "prior", "start_t": cfg.warm_start_t} if warm else {}
-    wrap(host, "lepard", head, eval_mode="replace", num_steps=int(k), sample_kwargs=kwargs,
-         seed=seed, threshold=cfg.threshold)  # fmt: skip
-    try:
-        with torch.no_grad():
-            out = host.eval()(data)
-    finally:
-        unwrap(host)
-    conf = out["conf_matrix_pred"]
-    src_c, tgt_c, index = read_matches(conf, out, cfg.threshold)
-    score = conf[0, index[:, 0], index[:, 1]].double().numpy() if len(index) else np.zeros(0)
-    a = src_c.double().numpy() * scale + c_src
-    b = tgt_c.double().numpy() * scale + c_tgt
-    result: Dict[str, Any] = {"src_corr": a, "tgt_corr": b, "score": score, "note": note}
-    if not nonrigid:
-        R, t, inlier = ransac_procrustes(
-            src_c, tgt_c, iterations=cfg.ransac_iterations, tau=cfg.ransac_tau,
-            generator=torch.Generator().manual_seed(seed),
-        )  # fmt: skip
-        valid = int(inlier.sum()) >= 3
-        if valid and refine:
-            # ICP on the (subsampled) clouds: the matches are between coarse superpoints
-            R, t, _ = icp_refine(
-                torch.from_numpy(sub_s), torch.from_numpy(sub_t), R, t,
-                max_distance=2 * cfg.voxel_size / 3,
-            )  # fmt: skip
-        R_np = R.numpy() if valid else np.eye(3)
-        t_np = (t.numpy() * scale + c_tgt - R_np @ c_src) if valid else np.zeros(3)
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R_np, t_np
-        result.update(transform=T, inlier=inlier.numpy(), valid=valid)
-        result["message"] = (
-            f"{len(index)} correspondences, {int(inlier.sum())} RANSAC inliers"
-            if valid
-            else f"no transform: {len(index)} correspondences and {int(inlier.sum())} "
-            "consistent ones (need 3); the clouds may not overlap"
-        )
-    else:
-        valid = len(index) > 0
-        flow = interpolate_flow(
-            torch.from_numpy(a), torch.from_numpy(b), torch.from_numpy(src)
-        ).numpy()
-        result.update(flow=flow, valid=valid)
-        if valid:
-            mag = np.linalg.norm(flow, axis=1)
-            result["message"] = (
-                f"{len(index)} correspondences; flow magnitude mean {mag.mean():.4g}, median "
-                f"{np.median(mag):.4g}, max {mag.max():.4g} (unit of the clouds)"
-            )
-        else:
-            result["message"] = "no correspondences: flow set to 0; the clouds may not overlap"
-    return result
-
-
-def write_registration(result: Dict[str, Any], path: Path) -> Path:
-    """Write a :func:`register_clouds` result as ``.npz`` or ``.txt``.
-
-    ``.npz``: arrays ``valid`` (bool), ``src_corr`` (K, 3), ``tgt_corr`` (K, 3), ``score``
-    (K,), and ``transform`` (4, 4) + ``inlier`` (K,) (rigid) or ``flow`` (P, 3) (non-rigid).
-
-    ``.txt``: ``#`` comment lines (the message; for rigid the 4 x 4 transform rows, prefixed
-    ``# T``), then one line per row of data: rigid ``sx sy sz tx ty tz score inlier`` per
-    correspondence; non-rigid ``fx fy fz`` per source point (in the input's order).
-    """
-    path = Path(path)
-    if path.suffix.lower() not in (".npz", ".txt"):
-        raise ValueError(f"out: expected a .npz or .txt file, got {path}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix.lower() == ".npz":
-        arrays = {k: np.asarray(v) for k, v in result.items() if k not in ("message", "note")}
-        np.savez(path, **arrays)
-        return path
-    lines = [f"# {result['message']}", f"# valid {int(result['valid'])}"]
-    if "transform" in result:
-        lines += ["# T " + " ".join(f"{v:.9g}" for v in row) for row in result["transform"]]
-        lines.append("# sx sy sz tx ty tz score inlier")
-        for a, b, s, i in zip(result["src_corr"], result["tgt_corr"], result["score"],
-                              result["inlier"]):  # fmt: skip
-            lines.append(" ".join(f"{v:.9g}" for v in (*a, *b, s)) + f" {int(i)}")
-    else:
-        lines.append("# fx fy fz (flow of each source point)")
-        lines += [" ".join(f"{v:.9g}" for v in row) for row in result["flow"]]
-    path.write_text("\n".join(lines) + "\n")
-    return path
-
-
-def main_register(args: Any) -> int:
-    """``diffreg register SRC TGT``: print the result; exit 1 when nothing was determined."""
-    try:
-        src = data3d.load_point_cloud(args.src)
-        tgt = data3d.load_point_cloud(args.tgt)
-        previous = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            result = register_clouds(
-                src, tgt, nonrigid=args.nonrigid, checkpoint_path=args.checkpoint,
-                steps=args.steps, warm=args.warm, refine=not args.no_icp, seed=args.seed,
-            )  # fmt: skip
-        finally:
-            torch.set_num_threads(previous)
-    except ValueError as err:
-        print(f"diffreg register: error: {err}", file=sys.stderr)
-        return 2
-    if result["note"]:
-        print(f"warning: {result['note']}", file=sys.stderr)
-    print(result["message"])
-    if "transform" in result and result["valid"]:
-        print("transform (tgt = R @ src + t), 4 x 4:")
-        for row in result["transform"]:
-            print("  " + " ".join(f"{v: .6f}" for v in row))
-    if args.out is not None:
-        print(f"wrote {write_registration(result, args.out)}")
-    return 0 if result["valid"] else 1

@@ -6,7 +6,7 @@ budget (iterations, batches, batch order) and seeds for every learned row:
 =====================  ==================================================================
 row                    what it is
 =====================  ==================================================================
-host alone             :class:`~diffreg_plugin.bench.matr2d3d_host.Matr2D3DHost` trained
+host alone             :class:`~diffreg_plugin.bench.hosts.matr2d3d.Matr2D3DHost` trained
                        with its own circle loss only
 Diff-Reg(backbone)     the same host (same initial weights, same batches) trained jointly
                        with the ``cross2d3d`` head (embedding ``lifted_procrustes_fourier``)
@@ -24,7 +24,8 @@ SIFT + PnP (ceiling)   kornia SIFT between the test image and the LEFT image (th
 =====================  ==================================================================
 
 Test data (real): ``skimage.data.stereo_motorcycle()`` (Middlebury 2014) through
-:func:`~diffreg_plugin.bench.data2d.load_stereo_motorcycle` at scale 1/3 (166 x 247). The point
+:func:`~diffreg_plugin.bench.data.images2d.load_stereo_motorcycle` at scale 1/3 (166 x 247). The
+point
 cloud is the LEFT view's disparity back-projected (``Z = f B / (d + doffs)``, left camera
 frame, metres) over a random horizontal window of the left image (overlap varies), subsampled;
 the image is a random crop of the RIGHT view, rotated in-plane about its principal point by a
@@ -38,7 +39,8 @@ motorcycle scene is never used in training.
 
 Training data (synthetic, no test asset): piecewise-planar scenes (a back wall, a floor, 2-3
 tilted panels at 0.8-1.8 m) textured with scikit-image's training photos
-(:data:`~diffreg_plugin.bench.data2d.PHOTOS_TRAIN`; the test photos incl. both motorcycle views
+(:data:`~diffreg_plugin.bench.data.images2d.PHOTOS_TRAIN`; the test photos incl. both motorcycle
+views
 are held out), ray-cast with exact depth; the point cloud is the visible surface seen from a
 second camera (0.1-0.3 m baseline, small rotation), cut to a random horizontal window, in that
 camera's frame; ``transform`` maps it into the image camera.
@@ -73,15 +75,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .. import metrics
-from ..api import MatchingMatrixDenoiser, create_denoiser
-from ..config import Config
-from ..pnp import weighted_pnp
-from ..wrap import unwrap, wrap
-from . import data2d
-from .matr2d3d_host import Matr2D3DHost, Matr2D3DHostLoss, make_matr2d3d_batch
-from .reporting import Progress, jsonable
-from .training import warmup_cosine
+from diffreg_plugin import metrics
+from diffreg_plugin.api import MatchingMatrixDenoiser, create_denoiser
+from diffreg_plugin.bench.data import images2d as data2d
+from diffreg_plugin.bench.hosts.matr2d3d import Matr2D3DHost, Matr2D3DHostLoss, make_matr2d3d_batch
+from diffreg_plugin.bench.reporting import Progress, jsonable
+from diffreg_plugin.bench.training import warmup_cosine
+from diffreg_plugin.config import Config
+from diffreg_plugin.pnp import weighted_pnp
+from diffreg_plugin.wrap import unwrap, wrap
 
 __all__ = [
     "QUICK",
@@ -607,7 +609,7 @@ def _evaluate_host(host: torch.nn.Module, pairs: Sequence[TestPair2D3D], batches
 
 def _evaluate_sift(pairs: Sequence[TestPair2D3D], cfg: Registration2D3DConfig, seed: int,
                    tick: Callable[[], None]) -> List[Dict[str, Any]]:  # fmt: skip
-    from .baselines2d import sift_match
+    from diffreg_plugin.bench.baselines.classical2d import sift_match
 
     rows = []
     for k, pair in enumerate(pairs):

@@ -10,7 +10,7 @@ warm start, on the same pairs with the same seeds, so the rows differ only by th
 - ``permutation``: the generic head trained on :mod:`permutation`'s synthetic problem (one
   training per seed), row accuracy on 512 held-out items.
 
-``python -m diffreg_plugin.bench.chains rigid3d [--checkpoint PATH] [--test-pairs 100]``
+``python -m diffreg_plugin.bench.runners.chains rigid3d [--checkpoint PATH] [--test-pairs 100]``
 prints the table and writes ``results/chains_<task>.json``.
 """
 
@@ -24,7 +24,7 @@ from typing import Any, Dict, List, Optional, Sequence
 import numpy as np
 import torch
 
-from .reporting import jsonable, paired_bootstrap
+from diffreg_plugin.bench.reporting import jsonable, paired_bootstrap
 
 CHAINS = (("soft", "ddim"), ("hard", "fresh"), ("hard", "ddim"), ("soft", "fresh"))
 STEPS = (1, 4, 10)
@@ -45,10 +45,11 @@ def run_3d(
     task: str, checkpoint: Optional[Path] = None, test_pairs: int = 100, seed: int = 0
 ) -> Dict[str, Any]:
     """Every variant of a 3D checkpoint's head on the benchmark's test sets (see module doc)."""
-    from ..wrap import unwrap, wrap
-    from . import registration3d as r3d
+    from diffreg_plugin.apps import register as register_app
+    from diffreg_plugin.bench.runners import registration3d as r3d
+    from diffreg_plugin.wrap import unwrap, wrap
 
-    modules, cfg, _ = r3d.load_pipeline(task, checkpoint)
+    modules, cfg, _ = register_app.load_pipeline(task, checkpoint)
     cfg = cfg.replace(test_pairs=test_pairs)
     main = r3d.metric_columns(task)[0]
     result: Dict[str, Any] = {"task": task, "metric": main, "sets": {}}
@@ -76,8 +77,8 @@ def run_3d(
 
 def run_permutation(seeds: Sequence[int] = (0, 1), train_steps: int = 600) -> Dict[str, Any]:
     """Every variant of the generic head on the synthetic permutation problem."""
-    from ..api import create_denoiser
-    from . import permutation as P
+    from diffreg_plugin.api import create_denoiser
+    from diffreg_plugin.bench.data import permutation as P
 
     rows: Dict[str, List[float]] = {}
     for seed in seeds:
@@ -125,7 +126,7 @@ def format_table(result: Dict[str, Any]) -> str:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m diffreg_plugin.bench.chains")
+    parser = argparse.ArgumentParser(prog="python -m diffreg_plugin.bench.runners.chains")
     parser.add_argument("task", choices=("rigid3d", "nonrigid3d", "permutation"))
     parser.add_argument("--checkpoint", type=Path, default=None, help="3D: default shipped")
     parser.add_argument("--test-pairs", type=int, default=100)

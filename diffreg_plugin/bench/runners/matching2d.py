@@ -7,7 +7,7 @@ learned row:
 =======================  ================================================================
 row                      what it is
 =======================  ================================================================
-host alone               :class:`~diffreg_plugin.bench.eloftr_host.ELoFTRHost` trained with
+host alone               :class:`~diffreg_plugin.bench.hosts.eloftr.ELoFTRHost` trained with
                          its own loss only (coarse focal + fine L2)
 Diff-Reg(backbone)       the same host (same initial weights, same batches) trained jointly
                          with the ``image2d`` head through ``wrap(host, "eloftr", head,
@@ -34,13 +34,14 @@ remedy (warm start)      that host + head, warm-started from the host's matrix e
 SIFT + RANSAC            kornia SIFT + mutual NN + ratio test, the same seeded RANSAC
 =======================  ================================================================
 
-Data (:mod:`~diffreg_plugin.bench.data2d`): homography pairs of real scikit-image photos, split
+Data (:mod:`~diffreg_plugin.bench.data.images2d`): homography pairs of real scikit-image photos,
+split
 by photo (the test photos, both motorcycle views included, are never seen in training), and
 the real Middlebury motorcycle stereo pair (``skimage.data.stereo_motorcycle()``) with its
 ground-truth disparity and calibration.
 
 Metrics. Homography pairs: the homography from the final (fine) matches by seeded kornia
-RANSAC (:func:`~diffreg_plugin.bench.baselines2d.estimate_homography`), mean corner error
+RANSAC (:func:`~diffreg_plugin.bench.baselines.classical2d.estimate_homography`), mean corner error
 (HPatches protocol), AUC at 3/5/10 px; coarse-match precision = the share of the host's coarse
 matches ``mkpts0_c -> mkpts1_c`` within ``coarse_px`` (one cell, Chebyshev) of the GT warp (a
 pair without matches counts 0; for SIFT its matches before RANSAC); time per pair = median
@@ -74,16 +75,17 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .. import metrics
-from .._checks import check_tensor
-from ..api import LossOutput, MatchingCondition, create_denoiser
-from ..config import Config
-from ..denoisers.image2d import Image2DDenoiser
-from ..diffusion import q_sample
-from ..wrap import get_state, unwrap, wrap
-from . import data2d
-from .baselines2d import estimate_homography, estimate_relative_pose, sift_homography, sift_match
-from .eloftr_host import (
+from diffreg_plugin import metrics
+from diffreg_plugin._checks import check_tensor
+from diffreg_plugin.api import LossOutput, MatchingCondition, create_denoiser
+from diffreg_plugin.bench.baselines.classical2d import (
+    estimate_homography,
+    estimate_relative_pose,
+    sift_homography,
+    sift_match,
+)
+from diffreg_plugin.bench.data import images2d as data2d
+from diffreg_plugin.bench.hosts.eloftr import (
     ELoFTRHost,
     ELoFTRHostConfig,
     ELoFTRHostLoss,
@@ -91,7 +93,11 @@ from .eloftr_host import (
     spvs_coarse,
     train_host,
 )
-from .reporting import Progress, jsonable, paired_bootstrap
+from diffreg_plugin.bench.reporting import Progress, jsonable, paired_bootstrap
+from diffreg_plugin.config import Config
+from diffreg_plugin.diffusion import q_sample
+from diffreg_plugin.heads.image2d import Image2DDenoiser
+from diffreg_plugin.wrap import get_state, unwrap, wrap
 
 __all__ = [
     "CI_METRICS",
@@ -131,7 +137,7 @@ class Matching2DConfig(Config):
     batch_size, iterations, lr, weight_decay, warmup: the training budget of every learned
         row (AdamW, linear warm-up then cosine decay, gradient clipping at 1).
     test_pairs: held-out homography pairs.
-    host: :class:`~diffreg_plugin.bench.eloftr_host.ELoFTRHostConfig` overrides (its seed is
+    host: :class:`~diffreg_plugin.bench.hosts.eloftr.ELoFTRHostConfig` overrides (its seed is
         the run's seed).
     head_d_model, head_layers, head_heads: the ``image2d`` head.
     steps: the k of Diff-Reg(steps=k). warm_steps, warm_t: the warm starts (host matrix and
@@ -233,7 +239,7 @@ class HostPredictionImage2D(Image2DDenoiser):
     evaluate).
 
     Args:
-        config, overrides: as :class:`~diffreg_plugin.denoisers.image2d.Image2DDenoiser`.
+        config, overrides: as :class:`~diffreg_plugin.heads.image2d.Image2DDenoiser`.
         prior_prob: share of items denoising the host's matrix (0 = a plain head).
         prior_max_t: the largest timestep of those items (the warm start's ``start_t``).
     """
@@ -710,7 +716,7 @@ def _run(quick: bool, seeds: Tuple[int, ...], cfg: Matching2DConfig, progress: b
             record[variant] = info
         training.append(record)
         if save_models is not None and seed == seeds[0]:
-            from ..checkpoint import save_modules
+            from diffreg_plugin.checkpoint import save_modules
 
             path = Path(save_models) / "image2d.pt"
             save_modules({"host_alone": models["host_alone"][0], "joint_host": models["joint"][0],

@@ -97,7 +97,7 @@ def _skimage() -> Any:
         import skimage.color
         import skimage.data  # noqa: F401  (lazy: an optional dependency)
     except ImportError as exc:  # pragma: no cover - exercised only without the extra
-        raise ImportError(f"diffreg_plugin.bench.data2d {_SKIMAGE_HINT}") from exc
+        raise ImportError(f"diffreg_plugin.bench.data.images2d {_SKIMAGE_HINT}") from exc
     import skimage
 
     return skimage

@@ -4,7 +4,7 @@ The paper's anchor: Diff-Reg took 164.2 ms per ScanNet pair against Efficient Lo
 6.4 times its host. This benchmark measures, side by side in one process (medians of repeats,
 the repeats interleaved so that load from other processes hits every row alike):
 
-1. ``overhead``: the ELoFTR-style reference host (:mod:`diffreg_plugin.bench.eloftr_host`,
+1. ``overhead``: the ELoFTR-style reference host (:mod:`diffreg_plugin.bench.hosts.eloftr`,
    configured as ELoFTR at 640 x 480: resnet18 to stride 8, d = 256, 8 heads, 4 aggregated
    attention layers with s = 4, so 60 x 80 = 4800 coarse cells per image; a stand-in of that
    cost when the module is missing) alone, and wrapped with a head in ``eval_mode="shadow"``
@@ -47,8 +47,8 @@ from typing import Any, Callable, Iterator, Optional
 import torch
 from torch import Tensor, nn
 
-from ..api import MatchingCondition, MatchingMatrixDenoiser, create_denoiser
-from ..projections import _masked_softmax, dual_softmax, sinkhorn
+from diffreg_plugin.api import MatchingCondition, MatchingMatrixDenoiser, create_denoiser
+from diffreg_plugin.projections import _masked_softmax, dual_softmax, sinkhorn
 
 __all__ = ["main", "run", "format_report"]
 
@@ -162,7 +162,7 @@ class StandInHost(nn.Module):
         self, d_model: int = 256, n_heads: int = 8, n_layers: int = 4, agg_size: int = 4, **_: Any
     ) -> None:
         super().__init__()
-        from ..aggregated_attention import AggregatedTransformer
+        from diffreg_plugin.aggregated_attention import AggregatedTransformer
 
         widths = (64, 128, d_model)
         layers, c_in = [], 1
@@ -198,14 +198,14 @@ def build_host(settings: dict, host: str = "auto") -> tuple[nn.Module, str]:
     options = dict(settings["host"])
     if host in ("auto", "reference"):
         try:
-            from .eloftr_host import ELoFTRHost
+            from diffreg_plugin.bench.hosts.eloftr import ELoFTRHost
         except ImportError:
             if host == "reference":
                 raise
         else:
             with _seeded(0):
                 model = ELoFTRHost(**options).eval()
-            return model, "reference ELoFTR-style host (diffreg_plugin.bench.eloftr_host), " + (
+            return model, "reference ELoFTR-style host (diffreg_plugin.bench.hosts.eloftr), " + (
                 ", ".join(f"{k}={v}" for k, v in options.items())
             )
     with _seeded(0):
@@ -236,7 +236,7 @@ def make_images(settings: dict) -> tuple[Tensor, Tensor]:
 
 def capture_condition(host: nn.Module, images: tuple[Tensor, Tensor]) -> MatchingCondition:
     """The condition the ``eloftr`` adapter builds at the host's coarse matching."""
-    from ..registry import ADAPTERS
+    from diffreg_plugin.registry import ADAPTERS
 
     adapter = ADAPTERS.get("eloftr")()
     captured: dict = {}
@@ -258,7 +258,7 @@ def bench_overhead(
     host: nn.Module, heads: dict[str, MatchingMatrixDenoiser], images, repeats: int
 ) -> dict:
     """Host alone against host + head (wrapped, shadow), interleaved; ratios per round."""
-    from ..wrap import unwrap, wrap
+    from diffreg_plugin.wrap import unwrap, wrap
 
     def plain() -> None:
         with torch.no_grad():
@@ -317,7 +317,7 @@ def bench_stages(
     ``host``: the host's forward, timed in the same rounds (key "host forward"), so that the
     floor of :func:`floor_ms` compares with a host time measured under the same load.
     """
-    from ..diffusion import DDIMSampler, sample_noise
+    from diffreg_plugin.diffusion import DDIMSampler, sample_noise
 
     B, M, N = cond.shape
     x = sample_noise((B, M, N), head.config.noise, generator=torch.Generator().manual_seed(0))
@@ -355,7 +355,7 @@ def bench_stages(
     def cacheable() -> None:
         # the part of the embedding that depends on the condition only (the same every step)
         if hasattr(head, "input"):  # image2d: standardise + one shared input projection
-            from ..embeddings2d import standardize
+            from diffreg_plugin.heads.image2d import standardize
 
             f0, f1 = cond.feats0, cond.feats1
             if head.config.standardize:
@@ -509,7 +509,7 @@ def bench_memory(head: str, feat_dim: int, settings: dict, threads: int) -> list
     env.pop("MALLOC_TRIM_THRESHOLD_", None)
     env["MALLOC_MMAP_THRESHOLD_"] = "65536"  # fixed: every matrix is its own mmap
     code = (
-        "import json, sys; from diffreg_plugin.bench.scale import _memory_worker; "
+        "import json, sys; from diffreg_plugin.bench.runners.scale import _memory_worker; "
         "print(json.dumps(_memory_worker(json.loads(sys.argv[1]))))"
     )
     done = subprocess.run(

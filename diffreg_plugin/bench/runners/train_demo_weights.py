@@ -1,9 +1,11 @@
 """Train the weights that ship with the package (``diffreg_plugin/weights/<task>.pt``).
 
-``python -m diffreg_plugin.bench.train_demo_weights [--tasks rigid3d nonrigid3d] [--out DIR]``
+``python -m diffreg_plugin.bench.runners.train_demo_weights [--tasks rigid3d nonrigid3d] [--out
+DIR]``
 
 For each task this runs the benchmark's training
-(:func:`~diffreg_plugin.bench.registration3d.train_models`) with :data:`DEMO_CONFIG` and seed
+(:func:`~diffreg_plugin.bench.runners.registration3d.train_models`) with :data:`DEMO_CONFIG` and
+seed
 0: the Lepard-style host alone and the same host (same initial weights, same batches) jointly
 with the Diff-Reg head, on the benchmark's training pairs (training meshes only; the demo's
 example pairs come from held-out meshes). It saves the three modules (``host_alone``, ``host``,
@@ -11,11 +13,11 @@ example pairs come from held-out meshes). It saves the three modules (``host_alo
 stored in float16 to keep the files small, with the config and the training record as metadata.
 
 The ``image2d`` task (:func:`train_image2d`, the weights of ``diffreg match``) trains the
-reference ELoFTR-style host (:class:`~diffreg_plugin.bench.eloftr_host.ELoFTRHost`,
+reference ELoFTR-style host (:class:`~diffreg_plugin.bench.hosts.eloftr.ELoFTRHost`,
 :data:`IMAGE2D_HOST`) jointly with the ``image2d`` Diff-Reg head (:data:`IMAGE2D_HEAD`) through
 ``wrap(host, "eloftr", head, loss_module=loss)`` on the homography pairs of
-:class:`~diffreg_plugin.bench.data2d.HomographyPairs` (``split="train"``: the training photos
-only), with the host's recipe (:func:`~diffreg_plugin.bench.eloftr_host.train_host`: AdamW,
+:class:`~diffreg_plugin.bench.data.images2d.HomographyPairs` (``split="train"``: the training photos
+only), with the host's recipe (:func:`~diffreg_plugin.bench.hosts.eloftr.train_host`: AdamW,
 warm-up, cosine decay, clipping); it then scores the host's own matches and the head's on
 held-out pairs (``split="test"``: photos never seen in training) and saves ``host`` and
 ``head`` to ``image2d.pt`` with the scores in the metadata.
@@ -36,7 +38,8 @@ from typing import Any, Dict, Optional, Sequence, Tuple
 
 import torch
 
-from . import registration3d as r3d
+from diffreg_plugin.apps import WEIGHTS_DIR
+from diffreg_plugin.bench.runners import registration3d as r3d
 
 #: Every task this script trains: the 3D registration tasks and the 2D matcher of
 #: ``diffreg match``.
@@ -49,7 +52,7 @@ IMAGE2D_HOST: Dict[str, Any] = {"backbone": "tiny", "d_model": 64, "n_heads": 4,
 #: The ``image2d`` head of ``image2d.pt`` (its defaults; ``feat_dim`` = the host's width).
 IMAGE2D_HEAD: Dict[str, Any] = {"d_model": 64, "n_layers": 4, "n_heads": 4}
 #: The training run of ``image2d.pt``: ``steps`` steps of ``batch`` pairs (default
-#: :class:`~diffreg_plugin.bench.data2d.HomographyConfig`: 160 x 160, rotations up to 30
+#: :class:`~diffreg_plugin.bench.data.images2d.HomographyConfig`: 160 x 160, rotations up to 30
 #: degrees), AdamW at ``lr`` with ``warmup`` steps then cosine decay, and the held-out
 #: evaluation (``test_pairs`` pairs of the test photos, the head sampled with ``sample_steps``
 #: from noise and ``warm_steps`` from the host's matrix noised to ``warm_start_t``; these are
@@ -117,7 +120,7 @@ def save_trained(
     Used by :func:`train_and_save` and by ``registration3d.run(..., save_models=DIR)`` (the
     benchmark's first seed), so both write the same file for the same config and seed.
     """
-    from ..checkpoint import save_modules
+    from diffreg_plugin.checkpoint import save_modules
 
     summary = {
         "seed": seed,
@@ -134,7 +137,7 @@ def save_trained(
         "wall_clock_s": wall_clock_s,
         "torch": torch.__version__,
         "python": platform.python_version(),
-        "recipe": "python -m diffreg_plugin.bench.train_demo_weights --tasks " + task,
+        "recipe": "python -m diffreg_plugin.bench.runners.train_demo_weights --tasks " + task,
     }
     host_alone, host, head = models
     path = Path(out_dir) / f"{task}.pt"
@@ -150,7 +153,7 @@ def save_trained(
 
 # ----- image2d: the reference ELoFTR-style host and the image2d head ----------------------------
 def _homography_batch(pairs: Any, start: int, size: int) -> Dict[str, Any]:
-    from .data2d import collate_pairs
+    from diffreg_plugin.bench.data.images2d import collate_pairs
 
     batch = collate_pairs([pairs[start + i] for i in range(size)])
     return {key: batch[key] for key in ("image0", "image1", "H_0to1")}
@@ -170,7 +173,7 @@ def evaluate_image2d(
 ) -> Dict[str, float]:
     """Score the matches of ``host`` (``head=None``) or of host + head on homography pairs.
 
-    Each pair goes through :func:`~diffreg_plugin.bench.match2d.match_tensors` (the code path
+    Each pair goes through :func:`~diffreg_plugin.apps.match.match_tensors` (the code path
     of ``diffreg match``). Scores (means over pairs): ``precision`` (share of coarse matches
     within 8 px, one cell, of the ground-truth warp, pairs with no match count 0),
     ``precision_fine_3px`` (refined matches within 3 px), ``matches`` (per pair) and the
@@ -184,10 +187,10 @@ def evaluate_image2d(
     Returns:
         The scores (floats).
     """
-    from ..metrics import homography_auc, homography_corner_error
-    from .baselines2d import estimate_homography
-    from .data2d import apply_homography
-    from .match2d import match_tensors
+    from diffreg_plugin.apps.match import match_tensors
+    from diffreg_plugin.bench.baselines.classical2d import estimate_homography
+    from diffreg_plugin.bench.data.images2d import apply_homography
+    from diffreg_plugin.metrics import homography_auc, homography_corner_error
 
     prec, prec_f, counts, errors = [], [], [], []
     for k in range(len(pairs)):
@@ -227,7 +230,7 @@ def train_image2d(out_dir: Path, *, seed: int = 0, progress: bool = True, **over
     The host (:data:`IMAGE2D_HOST`) and head (:data:`IMAGE2D_HEAD`, ``feat_dim`` = the host's
     ``d_model``) are built under ``torch.manual_seed(seed)``, wrapped with the ``eloftr``
     adapter (the diffusion loss is added to the host's ``data['loss']``), and trained with
-    :func:`~diffreg_plugin.bench.eloftr_host.train_host` on batches of training-photo
+    :func:`~diffreg_plugin.bench.hosts.eloftr.train_host` on batches of training-photo
     homography pairs (:data:`IMAGE2D_TRAINING`), on one thread. Then the host alone, the head
     from noise and the head warm-started are scored on held-out pairs
     (:func:`evaluate_image2d`), and ``host`` + ``head`` (unwrapped) are saved in float16 with
@@ -242,11 +245,11 @@ def train_image2d(out_dir: Path, *, seed: int = 0, progress: bool = True, **over
     Returns:
         The checkpoint's path.
     """
-    from ..api import create_denoiser
-    from ..checkpoint import save_modules
-    from ..wrap import unwrap, wrap
-    from .data2d import HomographyPairs
-    from .eloftr_host import ELoFTRHost, ELoFTRHostLoss, train_host
+    from diffreg_plugin.api import create_denoiser
+    from diffreg_plugin.bench.data.images2d import HomographyPairs
+    from diffreg_plugin.bench.hosts.eloftr import ELoFTRHost, ELoFTRHostLoss, train_host
+    from diffreg_plugin.checkpoint import save_modules
+    from diffreg_plugin.wrap import unwrap, wrap
 
     unknown = sorted(set(overrides) - set(IMAGE2D_TRAINING))
     if unknown:
@@ -324,7 +327,7 @@ def train_image2d(out_dir: Path, *, seed: int = 0, progress: bool = True, **over
         "wall_clock_s": total,
         "torch": torch.__version__,
         "python": platform.python_version(),
-        "recipe": "python -m diffreg_plugin.bench.train_demo_weights --tasks image2d",
+        "recipe": "python -m diffreg_plugin.bench.runners.train_demo_weights --tasks image2d",
     }
     path = Path(out_dir) / "image2d.pt"
     save_modules({"host": host, "head": head}, path, metadata=metadata, dtype=torch.float16)
@@ -337,10 +340,11 @@ def train_image2d(out_dir: Path, *, seed: int = 0, progress: bool = True, **over
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m diffreg_plugin.bench.train_demo_weights", description=__doc__.split("\n")[0]
+        prog="python -m diffreg_plugin.bench.runners.train_demo_weights",
+        description=__doc__.split("\n")[0],
     )
     parser.add_argument("--tasks", nargs="+", default=list(ALL_TASKS), choices=list(ALL_TASKS))
-    parser.add_argument("--out", type=Path, default=r3d.WEIGHTS_DIR, help="output folder")
+    parser.add_argument("--out", type=Path, default=WEIGHTS_DIR, help="output folder")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--iterations", type=int, default=None, help="override the iterations (image2d: steps)"

@@ -18,8 +18,8 @@ from typing import Callable
 
 import torch
 
-from ..api import MatchingCondition, create_denoiser
-from ..projections import sinkhorn
+from diffreg_plugin.api import MatchingCondition, create_denoiser
+from diffreg_plugin.projections import sinkhorn
 
 
 def median_ms(fn: Callable[[], object], repeats: int) -> float:

@@ -8,12 +8,82 @@ from typing import Any, Optional
 
 from torch import Tensor, nn
 
-from ..api import DenoiserConfig, MatchingCondition, MatchingMatrixDenoiser, Tokens
-from ..attention import InterleavedTransformer, TimestepEmbedding
-from ..embeddings import build_embedding
-from ..registry import DENOISERS
+from diffreg_plugin.api import DenoiserConfig, MatchingCondition, MatchingMatrixDenoiser, Tokens
+from diffreg_plugin.attention import InterleavedTransformer, TimestepEmbedding
+from diffreg_plugin.embeddings import build_embedding, fourier_features
+from diffreg_plugin.registry import DENOISERS, EMBEDDINGS
 
 
+# ----- warp embeddings -------------------------------------------------------------------------
+def soft_partners(p: Tensor, values1: Tensor, eps: float = 1e-6) -> tuple[Tensor, Tensor]:
+    """Expected partner values of each row under ``p`` and the row's match mass.
+
+    Args:
+        p: (B, M, N) non-negative matrix.
+        values1: (B, N, C) values of the columns.
+
+    Returns:
+        (B, M, C) mass-normalised average of ``values1`` per row, and the row mass (B, M, 1).
+    """
+    mass = p.sum(dim=-1, keepdim=True)
+    return (p @ values1) / (mass + eps), mass
+
+
+@EMBEDDINGS.register("soft_warp")
+class SoftWarpEmbedding(nn.Module):
+    """Generic match-to-warp: each token learns where the matrix sends it.
+
+    For every row token, the soft partner under ``p_t`` (the row-normalised average of the other
+    side's tokens and, when the condition has positions, of their positions) and the row's match
+    mass; symmetrically for the columns with ``p_t`` transposed. The result is added to the tokens.
+
+    Args:
+        d_model: token width.
+        n_freqs: Fourier frequencies for warped positions (positions are expected in unit scale).
+        use_positions: also encode warped positions; the condition must then carry ``pos0`` and
+            ``pos1`` (off by default so that every parameter is used in every step).
+    """
+
+    def __init__(self, d_model: int, n_freqs: int = 6, use_positions: bool = False) -> None:
+        super().__init__()
+        self.n_freqs = n_freqs
+        self.use_positions = use_positions
+        self.partner = nn.Linear(d_model, d_model)
+        self.mass = nn.Linear(1, d_model)
+        self.position = nn.Linear(3 * 2 * n_freqs, d_model) if use_positions else None
+
+    def _side(
+        self, p: Tensor, other_tokens: Tensor, other_pos: Optional[Tensor], tokens: Tensor
+    ) -> Tensor:
+        partner, mass = soft_partners(p, other_tokens)
+        out = tokens + self.partner(partner) + self.mass(mass)
+        if self.position is not None and other_pos is not None:
+            pos = nn.functional.pad(other_pos, (0, 3 - other_pos.shape[-1])).to(p.dtype)
+            warped, _ = soft_partners(p, pos)
+            out = out + self.position(fourier_features(warped, self.n_freqs))
+        return out
+
+    def forward(self, p_t: Tensor, cond: MatchingCondition, tokens: Tokens) -> Tokens:
+        if self.position is not None and (cond.pos0 is None or cond.pos1 is None):
+            raise ValueError("soft_warp with use_positions=True needs cond.pos0 and cond.pos1")
+        p_t = p_t.to(tokens.tok0.dtype)
+        tok0 = self._side(p_t, tokens.tok1, cond.pos1, tokens.tok0)
+        tok1 = self._side(p_t.transpose(1, 2), tokens.tok0, cond.pos0, tokens.tok1)
+        return Tokens(tok0, tok1, tokens.pe0, tokens.pe1)
+
+
+@EMBEDDINGS.register("none")
+class NoEmbedding(nn.Module):
+    """Ignores the noisy matrix (an ablation: the head becomes a plain matcher)."""
+
+    def __init__(self, d_model: int) -> None:
+        super().__init__()
+
+    def forward(self, p_t: Tensor, cond: MatchingCondition, tokens: Tokens) -> Tokens:
+        return tokens
+
+
+# ----- the head --------------------------------------------------------------------------------
 @dataclasses.dataclass(frozen=True)
 class GenericConfig(DenoiserConfig):
     """Options of the ``generic`` denoiser.

@@ -16,8 +16,8 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from ..api import MatchingCondition, MatchingMatrixDenoiser, create_denoiser
-from ..projections import dual_softmax
+from diffreg_plugin.api import MatchingCondition, MatchingMatrixDenoiser, create_denoiser
+from diffreg_plugin.projections import dual_softmax
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """``diffreg match IMG0 IMG1``: match two image files with the shipped 2D weights, draw the matches.
 
-The pipeline is the reference ELoFTR-style host (:mod:`diffreg_plugin.bench.eloftr_host`)
+The pipeline is the reference ELoFTR-style host (:mod:`diffreg_plugin.bench.hosts.eloftr`)
 wrapped with the ``image2d`` Diff-Reg head through the ``eloftr`` adapter
 (``wrap(host, "eloftr", head, eval_mode="replace", num_steps=K)``): the host's coarse matrix is
 replaced by the head's reverse-diffusion sample (from noise, or ``--warm``: from the host's own
@@ -8,7 +8,8 @@ matrix noised to ``warm_start_t``), the host re-derives its coarse matches from 
 them to sub-pixel positions with its fine stage. ``--no-head`` runs the host alone.
 
 Weights: ``diffreg_plugin/weights/image2d.pt`` (``python -m
-diffreg_plugin.bench.train_demo_weights --tasks image2d``: the host and the head trained jointly
+diffreg_plugin.bench.runners.train_demo_weights --tasks image2d``: the host and the head trained
+jointly
 on homographies of scikit-image's training photos, 160 x 160 crops), or ``--checkpoint PATH``, a
 local file with the modules ``host`` (an ``ELoFTRHost``) and ``head`` (an ``image2d`` head)
 written by :func:`diffreg_plugin.checkpoint.save_modules`. Nothing is downloaded.
@@ -41,6 +42,8 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from diffreg_plugin.apps import WEIGHTS_DIR
+
 __all__ = [
     "DEFAULT_RESIZE",
     "MIN_SIDE",
@@ -72,7 +75,7 @@ _HINT = (
 
 def shipped_weights() -> Path:
     """The path of the shipped 2D weights, ``diffreg_plugin/weights/image2d.pt``."""
-    return Path(__file__).resolve().parent.parent / "weights" / "image2d.pt"
+    return WEIGHTS_DIR / "image2d.pt"
 
 
 # ----- input -------------------------------------------------------------------------------------
@@ -167,14 +170,14 @@ def load_pipeline(
             ``head`` module, a host that is not an ``ELoFTRHost`` or a head whose ``feat_dim``
             differs from the host's width.
     """
-    from ..checkpoint import load_modules
-    from .eloftr_host import ELoFTRHost
+    from diffreg_plugin.bench.hosts.eloftr import ELoFTRHost
+    from diffreg_plugin.checkpoint import load_modules
 
     path = Path(checkpoint_path) if checkpoint_path is not None else shipped_weights()
     if checkpoint_path is None and not path.is_file():
         raise ValueError(
             f"--checkpoint: no shipped weights at {path}; train them with python -m "
-            "diffreg_plugin.bench.train_demo_weights --tasks image2d, or pass --checkpoint"
+            "diffreg_plugin.bench.runners.train_demo_weights --tasks image2d, or pass --checkpoint"
         )
     try:
         modules, metadata = load_modules(path, map_location="cpu")
@@ -221,7 +224,7 @@ def match_tensors(
         host: a plain (unwrapped) ELoFTR-style host.
         head: an ``image2d`` head, or None for the host's own matches.
         image0, image1: (1, H, W) or (1, 1, H, W) floating images in [0, 1], any size
-            (see :func:`~diffreg_plugin.bench.eloftr_host.match_pair`).
+            (see :func:`~diffreg_plugin.bench.hosts.eloftr.match_pair`).
         steps: sampling steps K >= 1.
         warm: warm-start from the host's coarse matrix, noised to ``warm_start_t``.
         warm_start_t: the warm start's timestep (0 <= t < 1000).
@@ -229,11 +232,11 @@ def match_tensors(
         threshold: the coarse threshold (None = the host's ``thr``).
 
     Returns:
-        :func:`~diffreg_plugin.bench.eloftr_host.match_pair`'s dict: ``mkpts0_f``, ``mkpts1_f``
+        :func:`~diffreg_plugin.bench.hosts.eloftr.match_pair`'s dict: ``mkpts0_f``, ``mkpts1_f``
         (M, 2), ``mconf`` (M,), ``mkpts0_c``, ``mkpts1_c``, ``conf_matrix`` (1, L0, L1), ...
     """
-    from ..wrap import unwrap, wrap
-    from .eloftr_host import match_pair
+    from diffreg_plugin.bench.hosts.eloftr import match_pair
+    from diffreg_plugin.wrap import unwrap, wrap
 
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"--steps: expected an int >= 1, got {steps!r}")

@@ -2,7 +2,7 @@
 
 For each task (rigid, non-rigid) the demo loads the shipped weights
 (``diffreg_plugin/weights/<task>.pt``, written by
-:mod:`diffreg_plugin.bench.train_demo_weights`: a Lepard-style host trained alone, the same
+:mod:`diffreg_plugin.bench.runners.train_demo_weights`: a Lepard-style host trained alone, the same
 host trained jointly with the head, and the head), builds example pairs from meshes that no
 model saw in training (fixed seeds), and prints the benchmark's table on them: host alone,
 Diff-Reg(backbone), Diff-Reg(steps=1), Diff-Reg(steps=k), best of 4 and 8 sampled chains, the
@@ -31,8 +31,8 @@ from typing import Any, Dict, List
 import numpy as np
 import torch
 
-from . import permutation
-from .reporting import jsonable
+from diffreg_plugin.bench.data import permutation
+from diffreg_plugin.bench.reporting import jsonable
 
 # Example pairs per test preset (two presets per task); quick mode uses fewer.
 EXAMPLES = 4
@@ -76,7 +76,8 @@ def main_permutation(args: argparse.Namespace) -> int:
 
 def example_pairs(task: str, cfg: Any, count: int) -> Dict[str, List[Any]]:
     """Example pairs per test preset, from the held-out meshes, with fixed seeds."""
-    from . import data3d, registration3d
+    from diffreg_plugin.bench.data import pairs3d as data3d
+    from diffreg_plugin.bench.runners import registration3d
 
     _, test_ids = registration3d._meshes(cfg.data_seed)
     maker = data3d.make_rigid_pairs if task == "rigid3d" else data3d.make_nonrigid_pairs
@@ -87,7 +88,7 @@ def example_pairs(task: str, cfg: Any, count: int) -> Dict[str, List[Any]]:
 
 
 def _gt_matrix(batch: dict) -> np.ndarray:
-    from ..adapters.lepard import coarse_matches_to_matrix
+    from diffreg_plugin.adapters.lepard import coarse_matches_to_matrix
 
     M, N = batch["s_pcd"].shape[1], batch["t_pcd"].shape[1]
     return coarse_matches_to_matrix(batch["coarse_matches"], 1, M, N)[0].float().numpy()
@@ -95,8 +96,8 @@ def _gt_matrix(batch: dict) -> np.ndarray:
 
 def _views(task: str, modules: dict, cfg: Any, pair: Any, batch: dict, seed: int) -> dict:
     """Host-alone and head matches on one pair, and the head's trajectory from noise."""
-    from ..wrap import get_state, unwrap, wrap
-    from . import registration3d as r3d
+    from diffreg_plugin.bench.runners import registration3d as r3d
+    from diffreg_plugin.wrap import get_state, unwrap, wrap
 
     host_alone, host, head = modules["host_alone"], modules["host"], modules["head"]
     with torch.no_grad():
@@ -158,7 +159,8 @@ def _views(task: str, modules: dict, cfg: Any, pair: Any, batch: dict, seed: int
 
 def main(args: argparse.Namespace) -> int:
     """``diffreg demo``: the 3D demo with the shipped weights (see the module docstring)."""
-    from . import registration3d as r3d
+    from diffreg_plugin.apps import register as register_app
+    from diffreg_plugin.bench.runners import registration3d as r3d
 
     start = time.perf_counter()
     out = Path(args.out)
@@ -170,7 +172,7 @@ def main(args: argparse.Namespace) -> int:
     panels: List[dict] = []
     try:
         for task in ("rigid3d", "nonrigid3d"):
-            modules, cfg, metadata = r3d.load_pipeline(task)
+            modules, cfg, metadata = register_app.load_pipeline(task)
             sets = example_pairs(task, cfg, count)
             batches = {name: [r3d.lepard_batch(p, cfg) for p in ps] for name, ps in sets.items()}
             rows = r3d.ROWS if not args.quick else tuple(r for r in r3d.ROWS if r != "baseline")
@@ -209,7 +211,7 @@ def main(args: argparse.Namespace) -> int:
             print()
             report["tasks"][task] = result
             try:
-                from . import figures
+                from diffreg_plugin.bench import figures
 
                 chosen = _subset(len(views["matrices"]) - 1, 6)
                 figures.trajectory(
@@ -229,7 +231,7 @@ def main(args: argparse.Namespace) -> int:
     path.write_text(json.dumps(jsonable(report), indent=1))
     written = [path]
     try:
-        from . import figures
+        from diffreg_plugin.bench import figures
 
         written.append(
             figures.correspondences(

@@ -1,0 +1,1 @@
+"""Benchmark data: ``pairs3d`` (mesh views), ``images2d`` (photos, stereo), ``permutation``."""

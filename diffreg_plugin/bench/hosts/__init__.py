@@ -1,0 +1,1 @@
+"""Reference hosts trained from random init: ``lepard``, ``eloftr``, ``matr2d3d``."""
