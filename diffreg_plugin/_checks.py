@@ -114,19 +114,38 @@ def check_int_pair(name: str, value: object, low: int = 1) -> tuple[int, int]:
     return check_int(name, value[0], low), check_int(name, value[1], low)
 
 
-def check_real(name: str, value: object) -> float:
-    """``value`` as a finite float (bool, NaN, inf refused), else a ValueError naming it."""
+def check_real(
+    name: str,
+    value: object,
+    low: float = -math.inf,
+    high: float = math.inf,
+    high_open: bool = False,
+) -> float:
+    """``value`` as a finite float in ``[low, high]`` (``[low, high)`` with ``high_open``; bool,
+    NaN, inf refused), else a ValueError naming ``name``."""
     ok = not isinstance(value, bool) and isinstance(value, numbers.Real)
-    if not (ok and math.isfinite(value)):
-        raise ValueError(f"{name}: expected a finite float, got {value!r}")
-    return float(value)
+    if ok:
+        value = float(value)
+        ok = (
+            math.isfinite(value) and low <= value and (value < high if high_open else value <= high)
+        )
+    if not ok:
+        if (low, high) == (-math.inf, math.inf):
+            raise ValueError(f"{name}: expected a finite float, got {value!r}")
+        bracket = ")" if high_open else "]"
+        raise ValueError(
+            f"{name}: expected a finite number in [{low}, {high}{bracket}, got {value!r}"
+        )
+    return value
 
 
-def check_positive(name: str, value: object) -> float:
-    """``value`` as a finite float > 0 (bool, NaN, inf refused), else a ValueError naming it."""
+def check_positive(name: str, value: object, allow_zero: bool = False) -> float:
+    """``value`` as a finite float > 0 (>= 0 with ``allow_zero``; bool, NaN, inf refused), else
+    a ValueError naming ``name``."""
     ok = not isinstance(value, bool) and isinstance(value, numbers.Real)
-    if not (ok and math.isfinite(value) and value > 0):
-        raise ValueError(f"{name}: expected a finite float > 0, got {value!r}")
+    if not (ok and math.isfinite(value) and (value >= 0 if allow_zero else value > 0)):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name}: expected a finite float {bound}, got {value!r}")
     return float(value)
 
 

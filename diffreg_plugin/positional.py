@@ -20,17 +20,11 @@ from typing import Sequence, Union
 import torch
 from torch import Tensor
 
+from diffreg_plugin._checks import check_positive
+
 __all__ = ["rotary_3d", "rope_2d", "axis_rotary"]
 
 Origin = Union[Tensor, Sequence[float], None]
-
-
-def _check_positive(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name}: expected a float > 0, got {type(value).__name__}")
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{name}: expected a finite float > 0, got {value}")
-    return float(value)
 
 
 def axis_rotary(
@@ -74,8 +68,8 @@ def axis_rotary(
             f"d_model={d_model} must be divisible by {2 * D} (2 channels x {D} axes) for a "
             f"rotary code of {D}-D positions"
         )
-    voxel_size = _check_positive("voxel_size", voxel_size)
-    base = _check_positive("base", base)
+    voxel_size = check_positive("voxel_size", voxel_size)
+    base = check_positive("base", base)
     cdtype = torch.promote_types(coords.dtype, torch.float32)
     x = coords.to(cdtype)
     if origin is not None:

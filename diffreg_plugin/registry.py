@@ -57,14 +57,16 @@ class Registry:
         return f"Registry(kind={self.kind!r}, group={self.group!r})"
 
     def register(
-        self, name: str, obj: Any = None, *, provider: str = BUILTIN
+        self, name: str, obj: Any = None, *, provider: Optional[str] = None
     ) -> Callable[[Any], Any] | Any:
         """Register ``obj`` under ``name``; usable as a decorator when ``obj`` is omitted.
 
         Args:
             name: the name users pass (``projection="name"``).
             obj: the object; omitted, a decorator is returned.
-            provider: the distribution providing it (built-ins: ``diffreg-plugin``).
+            provider: who provides it, as ``list_plugins`` reports it. None: ``diffreg-plugin``
+                for objects defined in this package or in the registry's built-in modules, else
+                the top-level package of the object's module (``__main__`` for a script).
 
         Returns:
             ``obj`` (or the decorator).
@@ -79,20 +81,29 @@ class Registry:
             raise TypeError(f"{self.kind} name must be a non-empty str, got {name!r}")
 
         def add(target: Any) -> Any:
+            source = provider if provider is not None else self._default_provider(target)
             if name in self._objects:
                 old = self._objects[name]
-                if self._providers[name] != provider or not _same_definition(old, target):
+                if self._providers[name] != source or not _same_definition(old, target):
                     raise ValueError(
                         f"{self.kind} {name!r} is already registered by {self._providers[name]!r} "
                         f"({_qualname(old)}); cannot register {_qualname(target)} "
-                        f"from {provider!r} under the same name"
+                        f"from {source!r} under the same name"
                     )
             self._objects[name] = target
-            self._providers[name] = provider
+            self._providers[name] = source
             self._loaded.discard(name)
             return target
 
         return add if obj is None else add(obj)
+
+    def _default_provider(self, obj: Any) -> str:
+        module = getattr(obj, "__module__", None)
+        if not isinstance(module, str):
+            return "unknown"
+        top = module.partition(".")[0]
+        builtin = any(module == m or module.startswith(m + ".") for m in self._builtin_modules)
+        return BUILTIN if builtin or top == "diffreg_plugin" else top
 
     def get(self, name: str) -> Any:
         """Return the object registered as ``name``, loading an entry point if needed.

@@ -11,6 +11,7 @@ import torch
 
 import diffreg_plugin as drp
 from diffreg_plugin import metrics
+from diffreg_plugin.bench.reporting import summarize_seeds
 from diffreg_plugin.bench.runners import matching2d as M
 
 pytest.importorskip("skimage")
@@ -131,10 +132,10 @@ def test_table_formatting_of_a_synthetic_result():
         rows[r] = {
             "label": M.row_labels(cfg)[r],
             "per_seed": [agg],
-            **M._summary([agg], M.HOMOGRAPHY_COLUMNS),
+            **summarize_seeds([agg], M.HOMOGRAPHY_COLUMNS),
             "per_pair": per_pair,
             "stereo": [stereo],
-            "stereo_summary": M._summary([stereo], M.STEREO_COLUMNS),
+            "stereo_summary": summarize_seeds([stereo], M.STEREO_COLUMNS),
         }
     result = {"quick": True, "seeds": [0], "config": cfg.to_dict(), "rows": rows,
               "thresholds": M.thresholds(cfg), "labels": M.row_labels(cfg),

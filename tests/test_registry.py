@@ -222,7 +222,7 @@ def test_entry_point_duplicating_builtin_warns_and_builtin_wins(fake_eps, module
     def alpha():
         return "builtin"
 
-    registry.register("alpha", alpha)
+    registry.register("alpha", alpha, provider=BUILTIN)  # as a built-in module would
     with pytest.warns(UserWarning) as record:
         names = registry.names()
     assert names == ["alpha", "beta"]
@@ -247,7 +247,7 @@ def test_builtin_registered_after_listing_still_wins_and_warns(fake_eps):
     registry = widget_registry()
     assert registry.providers() == {"late": "late-dist"}  # listed before the built-in exists
     sentinel = object()
-    registry.register("late", sentinel)
+    registry.register("late", sentinel, provider=BUILTIN)
     assert registry.get("late") is sentinel
     with pytest.warns(UserWarning, match="late-dist"):
         assert registry.providers() == {"late": BUILTIN}
@@ -403,7 +403,7 @@ def test_refresh_forgets_loaded_plugins(fake_eps, modules):
 def test_list_plugins_shape(fake_eps, monkeypatch):
     fake_eps(dist_entries("ext-dist", {"ext": "no_such_widget_module_xyz:e"}))
     widgets = widget_registry()
-    widgets.register("alpha", 1)
+    widgets.register("alpha", 1, provider=BUILTIN)
     gadgets = Registry("gadget", "diffreg_plugin_tests.gadgets")
     monkeypatch.setattr(reg_mod, "REGISTRIES", {"widgets": widgets, "gadgets": gadgets})
     assert reg_mod.list_plugins() == {
@@ -424,3 +424,22 @@ def test_global_registries():
     for key, registry in reg_mod.REGISTRIES.items():
         assert registry.group == f"diffreg_plugin.{key}"
         assert isinstance(registry.kind, str) and registry.kind in repr(registry)
+
+
+def test_default_provider_names_the_package_not_the_builtins(modules, holder, fake_eps):
+    fake_eps([])
+    registry = widget_registry()
+    holder.REG = registry
+    modules(
+        user_widget_mod=f"import {HOLDER} as h\n\ndef f():\n    pass\n\nh.REG.register('u', f)\n"
+    )
+    importlib.import_module("user_widget_mod")
+
+    def local():
+        pass
+
+    registry.register("local", local)
+    registry.register("thing", object())  # no __module__ to read
+    assert registry.providers() == {"u": "user_widget_mod", "local": __name__.partition(".")[0],
+                                   "thing": "unknown"}  # fmt: skip
+    assert reg_mod.DENOISERS.providers()["generic"] == BUILTIN  # the package's own definitions

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from diffreg_plugin.bench.data import permutation
-from diffreg_plugin.bench.reporting import jsonable
+from diffreg_plugin.bench.reporting import jsonable, summarize_seeds
 
 # Example pairs per test preset (two presets per task); quick mode uses fewer.
 EXAMPLES = 4
@@ -192,7 +192,7 @@ def main(args: argparse.Namespace) -> int:
                     "pairs": len(pairs),
                     "overlap_mean": float(np.mean([p.overlap for p in pairs])),
                     "rows": {
-                        row: {"label": result["labels"][row], **r3d._summary(
+                        row: {"label": result["labels"][row], **summarize_seeds(
                             [r3d._aggregate(task, per_pair[row])]), "per_pair": [per_pair[row]]}
                         for row in rows
                     },

@@ -14,12 +14,12 @@ what to install (the ``bench3d`` extra, or the package itself).
 
 from __future__ import annotations
 
-import math
-import numbers
 import time
 from typing import Tuple
 
 import numpy as np
+
+from diffreg_plugin._checks import check_int, check_positive
 
 __all__ = ["cpd_nonrigid", "fpfh_ransac"]
 
@@ -46,23 +46,6 @@ def _points(name: str, value: object, minimum: int) -> np.ndarray:
     if not np.isfinite(arr).all():
         raise ValueError(f"{name}: contains NaN or Inf values")
     return arr
-
-
-def _positive(name: str, value: object, allow_zero: bool = False) -> float:
-    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
-    if ok:
-        value = float(value)
-        ok = math.isfinite(value) and (value >= 0 if allow_zero else value > 0)
-    if not ok:
-        bound = ">= 0" if allow_zero else "> 0"
-        raise ValueError(f"{name}: expected a finite number {bound}, got {value!r}")
-    return value
-
-
-def _count(name: str, value: object, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
-        raise ValueError(f"{name}: expected an int >= {minimum}, got {value!r}")
-    return int(value)
 
 
 def fpfh_ransac(
@@ -109,12 +92,12 @@ def fpfh_ransac(
         ValueError: naming the argument for bad inputs.
     """
     src_np, tgt_np = _points("src", src, 8), _points("tgt", tgt, 8)
-    voxel = _positive("voxel_size", voxel_size)
-    iters = _count("max_iterations", max_iterations, 1)
-    conf = _positive("confidence", confidence)
+    voxel = check_positive("voxel_size", voxel_size)
+    iters = check_int("max_iterations", max_iterations, 1)
+    conf = check_positive("confidence", confidence)
     if conf > 1.0:
         raise ValueError(f"confidence: expected a number in (0, 1], got {confidence!r}")
-    seed = _count("seed", seed, 0)
+    seed = check_int("seed", seed, 0)
     try:
         import open3d as o3d
     except ImportError as err:
@@ -216,15 +199,15 @@ def cpd_nonrigid(
         ValueError: naming the argument for bad inputs.
     """
     src_np, tgt_np = _points("src", src, 3), _points("tgt", tgt, 3)
-    beta = _positive("beta", beta)
-    lam = _positive("lam", lam)
-    w = _positive("w", w, allow_zero=True)
+    beta = check_positive("beta", beta)
+    lam = check_positive("lam", lam)
+    w = check_positive("w", w, allow_zero=True)
     if w >= 1.0:
         raise ValueError(f"w: expected a number in [0, 1), got {w!r}")
-    iters = _count("max_iterations", max_iterations, 1)
-    tol = _positive("tolerance", tolerance, allow_zero=True)
-    cap = _count("max_points", max_points, 3)
-    seed = _count("seed", seed, 0)
+    iters = check_int("max_iterations", max_iterations, 1)
+    tol = check_positive("tolerance", tolerance, allow_zero=True)
+    cap = check_int("max_points", max_points, 3)
+    seed = check_int("seed", seed, 0)
     try:
         from pycpd import DeformableRegistration
     except ImportError as err:

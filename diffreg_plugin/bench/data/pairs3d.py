@@ -40,13 +40,14 @@ from __future__ import annotations
 import functools
 import importlib.util
 import math
-import numbers
 import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
+
+from diffreg_plugin._checks import check_int, check_real
 
 __all__ = [
     "OVERLAP_PRESETS",
@@ -137,29 +138,6 @@ def _spatial():
 # --------------------------------------------------------------------------------------------
 # Argument checks
 # --------------------------------------------------------------------------------------------
-
-
-def _check_int(name: str, value: object, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
-        raise ValueError(f"{name}: expected an int >= {minimum}, got {value!r}")
-    return int(value)
-
-
-def _check_float(
-    name: str, value: object, low: float = 0.0, high: float = math.inf, high_open: bool = False
-) -> float:
-    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
-    if ok:
-        value = float(value)
-        ok = (
-            math.isfinite(value) and low <= value and (value < high if high_open else value <= high)
-        )
-    if not ok:
-        bracket = ")" if high_open else "]"
-        raise ValueError(
-            f"{name}: expected a finite number in [{low}, {high}{bracket}, got {value!r}"
-        )
-    return value
 
 
 def _check_overlap_range(overlap_range: object) -> Tuple[float, float]:
@@ -526,7 +504,7 @@ def read_mesh_file(path: Union[str, Path]) -> Tuple[np.ndarray, Optional[np.ndar
 def _as_rng(seed: Union[int, np.random.Generator], name: str = "seed") -> np.random.Generator:
     if isinstance(seed, np.random.Generator):
         return seed
-    return np.random.default_rng(_check_int(name, seed, 0))
+    return np.random.default_rng(check_int(name, seed, 0))
 
 
 def _diameter(points: np.ndarray) -> float:
@@ -595,7 +573,7 @@ def sample_surface(
         raise ValueError(f"faces: expected an integer array of shape (F, 3), got {tri.shape}")
     if len(tri) and (tri.min() < 0 or tri.max() >= len(verts)):
         raise ValueError(f"faces: indices out of range [0, {len(verts)})")
-    n = _check_int("n", n, 0)
+    n = check_int("n", n, 0)
     rng = _as_rng(seed)
     a, b, c = verts[tri[:, 0]], verts[tri[:, 1]], verts[tri[:, 2]]
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
@@ -856,8 +834,8 @@ def mesh_split(
     Returns:
         ``(train_ids, test_ids)``, each sorted.
     """
-    seed = _check_int("seed", seed, 0)
-    frac = _check_float("test_fraction", test_fraction, 0.0, 1.0, high_open=True)
+    seed = check_int("seed", seed, 0)
+    frac = check_real("test_fraction", test_fraction, 0.0, 1.0, high_open=True)
     if frac == 0.0:
         raise ValueError("test_fraction: expected a number in (0, 1), got 0.0")
     ids = available_meshes() if mesh_ids is None else [str(m) for m in mesh_ids]
@@ -897,7 +875,7 @@ def overlap_ratio(src_in_tgt: np.ndarray, tgt: np.ndarray, radius: float) -> flo
         The overlap in [0, 1]; 0.0 when either cloud is empty.
     """
     a, b = _check_points("src_in_tgt", src_in_tgt), _check_points("tgt", tgt)
-    r = _check_float("radius", radius, 0.0)
+    r = check_real("radius", radius, 0.0)
     if len(a) == 0 or len(b) == 0 or r == 0.0:
         return 0.0
     tree = _spatial().cKDTree
@@ -921,7 +899,7 @@ def gt_correspondences(
         (K, 2) int64 array of (source index, target index).
     """
     a, b = _check_points("src_in_tgt", src_in_tgt), _check_points("tgt", tgt)
-    r = _check_float("radius", radius, 0.0)
+    r = check_real("radius", radius, 0.0)
     if len(a) == 0 or len(b) == 0:
         return np.zeros((0, 2), dtype=np.int64)
     tree = _spatial().cKDTree
@@ -1157,17 +1135,17 @@ def _common_checks(
     seed: object,
     keep_range: object,
 ) -> Tuple:
-    n = _check_int("n_pairs", n_pairs, 0)
+    n = check_int("n_pairs", n_pairs, 0)
     lo, hi = _check_overlap_range(overlap_range)
-    pts = _check_int("points", points, 16)
-    rot = _check_float("max_rotation_deg", max_rotation_deg, 0.0, 180.0)
-    trans = _check_float("max_translation", max_translation, 0.0)
-    sd = _check_float("noise", noise, 0.0)
-    out = _check_float("outlier_ratio", outlier_ratio, 0.0, 1.0, high_open=True)
-    rad = _check_float("overlap_radius", overlap_radius, 0.0)
+    pts = check_int("points", points, 16)
+    rot = check_real("max_rotation_deg", max_rotation_deg, 0.0, 180.0)
+    trans = check_real("max_translation", max_translation, 0.0)
+    sd = check_real("noise", noise, 0.0)
+    out = check_real("outlier_ratio", outlier_ratio, 0.0, 1.0, high_open=True)
+    rad = check_real("overlap_radius", overlap_radius, 0.0)
     if rad == 0.0:
         raise ValueError("overlap_radius: expected a number > 0, got 0.0")
-    seed_ = _check_int("seed", seed, 0)
+    seed_ = check_int("seed", seed, 0)
     try:
         k_lo, k_hi = (float(v) for v in keep_range)  # type: ignore[union-attr]
     except (TypeError, ValueError):
@@ -1279,7 +1257,7 @@ def make_rigid_pairs(
         n_pairs, overlap_range, points, max_rotation_deg, max_translation, noise,
         outlier_ratio, overlap_radius, seed, keep_range,
     )  # fmt: skip
-    base = _check_float("base_rotation_deg", base_rotation_deg, 0.0, 180.0)
+    base = check_real("base_rotation_deg", base_rotation_deg, 0.0, 180.0)
     meshes = _resolve(mesh_ids)
     pairs = []
     for i in range(n):
@@ -1405,10 +1383,10 @@ def make_nonrigid_pairs(
         n_pairs, overlap_range, points, max_rotation_deg, max_translation, noise,
         outlier_ratio, overlap_radius, seed, keep_range,
     )  # fmt: skip
-    amp = _check_float("deformation", deformation, 0.0)
-    bumps = _check_int("n_bumps", n_bumps, 0)
-    bend = _check_float("bend_deg", bend_deg, 0.0, 180.0)
-    prob = _check_float("bend_prob", bend_prob, 0.0, 1.0)
+    amp = check_real("deformation", deformation, 0.0)
+    bumps = check_int("n_bumps", n_bumps, 0)
+    bend = check_real("bend_deg", bend_deg, 0.0, 180.0)
+    prob = check_real("bend_prob", bend_prob, 0.0, 1.0)
     meshes = _resolve(mesh_ids)
     pairs = []
     for i in range(n):
@@ -1483,7 +1461,7 @@ def load_point_cloud(
     verts, faces = read_mesh_file(path)
     rng = _as_rng(seed)
     if points is not None:
-        points = _check_int("points", points, 1)
+        points = check_int("points", points, 1)
     if faces is not None:
         try:
             cloud = sample_surface(verts, faces, 20000 if points is None else points, rng)

@@ -68,7 +68,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from diffreg_plugin._checks import check_tensor
+from diffreg_plugin._checks import check_int, check_tensor
 from diffreg_plugin.aggregated_attention import AggregatedTransformer
 from diffreg_plugin.attention import InterleavedTransformer
 from diffreg_plugin.config import Config
@@ -158,17 +158,12 @@ class ELoFTRHostConfig(Config):
     seed: int = 0
 
     def __post_init__(self) -> None:
-        def _int(name: str, low: int) -> None:
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < low:
-                raise ValueError(f"{name}: expected an int >= {low}, got {v!r}")
-
         for name, low in (
             ("d_model", 4), ("n_heads", 1), ("n_layers", 0), ("agg_size", 1), ("border_rm", 0),
             ("train_pad_num_gt_min", 0), ("fine_dim", 4), ("fine_window", 3),
             ("fine_layers", 0), ("fine_heads", 1),
         ):  # fmt: skip
-            _int(name, low)
+            check_int(name, getattr(self, name), low)
         if self.d_model % self.n_heads or (self.d_model // self.n_heads) % 4:
             raise ValueError(
                 f"d_model={self.d_model}, n_heads={self.n_heads}: the head width must be an "

@@ -46,7 +46,7 @@ from typing import Any, Optional, Sequence, Union
 import torch
 from torch import Tensor, nn
 
-from diffreg_plugin._checks import check_mask, check_tensor
+from diffreg_plugin._checks import check_mask, check_positive, check_tensor
 from diffreg_plugin.adapters.lepard import coarse_matches_to_matrix
 from diffreg_plugin.attention import InterleavedTransformer
 from diffreg_plugin.config import Config
@@ -133,7 +133,7 @@ def mutual_nn_matches(src: Tensor, tgt: Tensor, radius: float) -> Tensor:
     """
     check_tensor("src", src, (None, 3), floating=True, finite=True)
     check_tensor("tgt", tgt, (None, 3), floating=True, finite=True)
-    radius = _positive("radius", radius)
+    radius = check_positive("radius", radius)
     if src.shape[0] == 0 or tgt.shape[0] == 0:
         return torch.zeros(2, 0, dtype=torch.int64, device=src.device)
     dtype = torch.promote_types(src.dtype, tgt.dtype)
@@ -224,7 +224,7 @@ def make_lepard_batch(
         raise TypeError(f"num_superpoints: expected an int >= 1, got {num_superpoints!r}")
     if num_superpoints < 1:
         raise ValueError(f"num_superpoints: expected an int >= 1, got {num_superpoints}")
-    match_radius = _positive("match_radius", match_radius)
+    match_radius = check_positive("match_radius", match_radius)
     dtype = src_points[0].dtype if B else torch.float32
     device = src_points[0].device if B else torch.device("cpu")
     transforms = _check_transforms(gt_transform, B, dtype, device)
@@ -317,8 +317,8 @@ class LepardHostConfig(Config):
             raise ValueError(
                 f"input_features: expected one of {INPUT_FEATURES}, got {self.input_features!r}"
             )
-        _positive("voxel_size", self.voxel_size)
-        _positive("temperature", self.temperature)
+        check_positive("voxel_size", self.voxel_size)
+        check_positive("temperature", self.temperature)
 
 
 class PointEncoder(nn.Module):
@@ -427,7 +427,7 @@ class CoarseTransformer(nn.Module):
     def __init__(self, d_model: int, n_heads: int, n_layers: int, voxel_size: float) -> None:
         super().__init__()
         self.d_model = d_model
-        self.voxel_size = _positive("voxel_size", voxel_size)
+        self.voxel_size = check_positive("voxel_size", voxel_size)
         self.layers = InterleavedTransformer(d_model, n_heads, n_layers)
 
     def forward(
@@ -492,7 +492,7 @@ class Matching(nn.Module):
         self.confidence_threshold = float(confidence_threshold)
         # one projection for both sides: the two clouds play the same role (siamese)
         self.proj = nn.Linear(d_model, d_model, bias=False)
-        log_t = torch.tensor(math.log(_positive("temperature", temperature)))
+        log_t = torch.tensor(math.log(check_positive("temperature", temperature)))
         if learn_temperature:
             self.log_temperature = nn.Parameter(log_t)
         else:
@@ -707,14 +707,6 @@ class LepardHostLoss(nn.Module):
 
 
 # ----- helpers ------------------------------------------------------------------------------------
-def _positive(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name}: expected a float > 0, got {type(value).__name__}")
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{name}: expected a finite float > 0, got {value}")
-    return float(value)
-
-
 def _check_cloud_list(name: str, clouds: object) -> int:
     if isinstance(clouds, Tensor) or not isinstance(clouds, Sequence):
         raise TypeError(f"{name}: expected a list of (P, 3) tensors, got {type(clouds).__name__}")

@@ -59,14 +59,13 @@ must be divisible by the superpixel grid. Nothing of the caller's data is modifi
 from __future__ import annotations
 
 import dataclasses
-import numbers
 from typing import Any, Mapping, Optional, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from diffreg_plugin._checks import check_tensor
+from diffreg_plugin._checks import check_int, check_positive, check_tensor
 from diffreg_plugin.adapters.matr2d3d_geometry import (
     depth_to_metres,
     mutual_topk_mask,
@@ -1035,16 +1034,14 @@ def make_matr2d3d_batch(
     check_tensor("points", points, (None, 3), floating=True, finite=True)
     if transform is not None:
         check_tensor("transform", transform, (4, 4), floating=True, finite=True)
-    if isinstance(num_nodes, bool) or not isinstance(num_nodes, numbers.Integral) or num_nodes < 1:
-        raise ValueError(f"num_nodes: expected an int >= 1, got {num_nodes!r}")
+    check_int("num_nodes", num_nodes)
     positives = {
         "depth_scale": depth_scale,
         "matching_radius_2d": matching_radius_2d,
         "matching_radius_3d": matching_radius_3d,
     }
     for name, value in positives.items():
-        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not value > 0:
-            raise ValueError(f"{name}: expected a float > 0, got {value!r}")
+        check_positive(name, value)
     pts = points.detach().float()
     if max_points is not None and pts.shape[0] > max_points:
         pts = pts[torch.randperm(pts.shape[0], generator=generator)[:max_points].to(pts.device)]

@@ -93,7 +93,14 @@ from diffreg_plugin.bench.hosts.eloftr import (
     spvs_coarse,
     train_host,
 )
-from diffreg_plugin.bench.reporting import Progress, jsonable, paired_bootstrap
+from diffreg_plugin.bench.reporting import (
+    Progress,
+    format_cell,
+    format_grid,
+    jsonable,
+    paired_bootstrap,
+    summarize_seeds,
+)
 from diffreg_plugin.config import Config
 from diffreg_plugin.diffusion import q_sample
 from diffreg_plugin.heads.image2d import Image2DDenoiser
@@ -115,6 +122,9 @@ __all__ = [
     "run",
     "write_outputs",
 ]
+
+#: Decimals per metric in the printed tables (3 for the others).
+DIGITS = {"ms_per_pair": 0, "matches": 1, "rot_err": 2, "t_err": 2}
 
 ROWS = (
     "host", "backbone", "steps1", "stepsk", "warm", "gt_diag", "remedy_backbone", "remedy_warm",
@@ -581,19 +591,6 @@ def _aggregate(per_pair: Sequence[Mapping[str, float]]) -> Dict[str, float]:
     }  # fmt: skip
 
 
-def _summary(per_seed: Sequence[Mapping[str, float]], columns: Sequence[str]) -> Dict[str, Any]:
-    """Mean and standard deviation over seeds (of the finite values; ``failures`` counts the
-    others, e.g. a failed pose); the mean is inf when every seed failed."""
-    mean, spread, failures = {}, {}, {}
-    for c in columns:
-        v = np.array([s[c] for s in per_seed], dtype=np.float64)
-        finite = v[np.isfinite(v)]
-        mean[c] = float(np.mean(finite)) if finite.size else float("inf")
-        spread[c] = float(np.std(finite, ddof=1)) if finite.size > 1 else None
-        failures[c] = int(v.size - finite.size)
-    return {"mean": mean, "spread": spread, "failures": failures}
-
-
 def _values(per_pair: Sequence[Sequence[Mapping[str, float]]], metric: str) -> np.ndarray:
     key = "corner_error" if metric.startswith("AUC@") else metric
     return np.array([[p[key] for p in seed_rows] for seed_rows in per_pair], dtype=np.float64)
@@ -733,9 +730,9 @@ def _run(quick: bool, seeds: Tuple[int, ...], cfg: Matching2DConfig, progress: b
     labels = row_labels(cfg)
     rows = {
         r: {"label": labels[r], "per_seed": per_seed[r],
-            **_summary(per_seed[r], HOMOGRAPHY_COLUMNS),
+            **summarize_seeds(per_seed[r], HOMOGRAPHY_COLUMNS),
             "per_pair": per_pair[r], "stereo": stereo_rows[r],
-            "stereo_summary": _summary(stereo_rows[r], STEREO_COLUMNS)}
+            "stereo_summary": summarize_seeds(stereo_rows[r], STEREO_COLUMNS)}
         for r in ROWS
     }  # fmt: skip
     result: Dict[str, Any] = {
@@ -764,27 +761,6 @@ def _run(quick: bool, seeds: Tuple[int, ...], cfg: Matching2DConfig, progress: b
 
 
 # ----- output -------------------------------------------------------------------------------------
-def _fmt(value: Optional[float], spread: Optional[float], key: str) -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "n/a"
-    if isinstance(value, float) and math.isinf(value):
-        return "fail"
-    digits = {"ms_per_pair": 0, "matches": 1, "rot_err": 2, "t_err": 2}.get(key, 3)
-    text = f"{value:.{digits}f}"
-    if spread is not None:
-        text += f"±{spread:.{digits}f}"
-    return text
-
-
-def _grid(head: Sequence[str], cells: Sequence[Sequence[str]]) -> List[str]:
-    widths = [max(len(x[k]) for x in [*cells, head]) for k in range(len(head))]
-    lines = []
-    for row in [head, ["-" * w for w in widths], *cells]:
-        lines.append("  ".join(x.ljust(w) if k == 0 else x.rjust(w)
-                               for k, (x, w) in enumerate(zip(row, widths))))  # fmt: skip
-    return lines
-
-
 def format_table(result: Mapping[str, Any]) -> str:
     """The result as plain-text tables: homography (mean ± std over seeds), CIs, stereo."""
     cfg, rows = result["config"], result["rows"]
@@ -797,9 +773,10 @@ def format_table(result: Mapping[str, Any]) -> str:
     ]  # fmt: skip
     lines += [f"  {k}: {v}" for k, v in result["thresholds"].items()]
     head = ["row", *(c.replace("ms_per_pair", "ms/pair") for c in HOMOGRAPHY_COLUMNS)]
-    cells = [[rows[r]["label"], *(_fmt(rows[r]["mean"][c], rows[r]["spread"][c], c)
-                                  for c in HOMOGRAPHY_COLUMNS)] for r in ROWS]  # fmt: skip
-    lines += ["", "homography pairs", *_grid(head, cells)]
+    cells = [[rows[r]["label"], *(
+        format_cell(rows[r]["mean"][c], rows[r]["spread"][c], DIGITS.get(c, 3))
+        for c in HOMOGRAPHY_COLUMNS)] for r in ROWS]  # fmt: skip
+    lines += ["", "homography pairs", *format_grid(head, cells)]
     ci = result.get("ci", {})
     if ci:
         head = ["row", "vs", *(f"Δ{m} [95% CI]" for m in CI_METRICS)]
@@ -812,14 +789,15 @@ def format_table(result: Mapping[str, Any]) -> str:
                 f"{c[m]['delta']:+.3f} [{c[m]['lo']:+.3f}, {c[m]['hi']:+.3f}]"
                 for m in CI_METRICS)])  # fmt: skip
         lines += ["", "paired bootstrap over test pairs (difference of the row minus 'vs')",
-                  *_grid(head, cells)]  # fmt: skip
+                  *format_grid(head, cells)]  # fmt: skip
     head = ["row", *(c.replace("rot_err", "rot err°").replace("t_err", "t-dir err°")
                      for c in STEREO_COLUMNS)]  # fmt: skip
-    cells = [[rows[r]["label"], *(_fmt(rows[r]["stereo_summary"]["mean"][c],
-                                       rows[r]["stereo_summary"]["spread"][c], c)
+    cells = [[rows[r]["label"], *(format_cell(rows[r]["stereo_summary"]["mean"][c],
+                                              rows[r]["stereo_summary"]["spread"][c],
+                                              DIGITS.get(c, 3))
                                   for c in STEREO_COLUMNS)] for r in ROWS]  # fmt: skip
     lines += ["", f"stereo pair (Middlebury motorcycle, {result['data']['stereo']})",
-              *_grid(head, cells)]  # fmt: skip
+              *format_grid(head, cells)]  # fmt: skip
     if result.get("training"):
         lines.append("")
         lines.append("training wall clock (s), host alone / joint / remedy: " + ", ".join(

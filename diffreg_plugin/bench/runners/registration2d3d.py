@@ -79,7 +79,13 @@ from diffreg_plugin import metrics
 from diffreg_plugin.api import MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.bench.data import images2d as data2d
 from diffreg_plugin.bench.hosts.matr2d3d import Matr2D3DHost, Matr2D3DHostLoss, make_matr2d3d_batch
-from diffreg_plugin.bench.reporting import Progress, jsonable
+from diffreg_plugin.bench.reporting import (
+    Progress,
+    format_cell,
+    format_grid,
+    jsonable,
+    summarize_seeds,
+)
 from diffreg_plugin.bench.training import warmup_cosine
 from diffreg_plugin.config import Config
 from diffreg_plugin.pnp import weighted_pnp
@@ -99,6 +105,9 @@ __all__ = [
     "run",
     "write_outputs",
 ]
+
+#: Decimals per metric in the printed tables (3 for the others).
+DIGITS = {"ms_per_pair": 0, "matches": 1, "RRE": 2}
 
 ROWS = ("host", "backbone", "steps1", "stepsk", "pnp", "baseline")
 COLUMNS = ("IR", "FMR", "RR", "RRE", "RTE", "matches", "ms_per_pair")
@@ -642,13 +651,6 @@ def _aggregate(per_pair: Sequence[Dict[str, Any]], cfg: Registration2D3DConfig) 
     }
 
 
-def _summary(per_seed: Sequence[Dict[str, float]]) -> Dict[str, Dict[str, Optional[float]]]:
-    mean = {c: float(np.mean([s[c] for s in per_seed])) for c in COLUMNS}
-    spread = {c: (float(np.std([s[c] for s in per_seed], ddof=1)) if len(per_seed) > 1 else None)
-              for c in COLUMNS}  # fmt: skip
-    return {"mean": mean, "spread": spread}
-
-
 def row_labels(cfg: Registration2D3DConfig) -> Dict[str, str]:
     """Row key -> printed label."""
     return {
@@ -803,7 +805,7 @@ def _run(quick: bool, seeds: Tuple[int, ...], cfg: Registration2D3DConfig, progr
             r: {
                 "label": labels[r],
                 "per_seed": per_seed[r],
-                **_summary(per_seed[r]),
+                **summarize_seeds(per_seed[r], COLUMNS),
                 "per_pair": per_pair[r],
             }
             for r in ROWS
@@ -831,16 +833,6 @@ def ordering(result: Dict[str, Any]) -> Dict[str, Any]:
     return out
 
 
-def _fmt(value: Optional[float], spread: Optional[float], key: str) -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "n/a"
-    digits = {"ms_per_pair": 0, "matches": 1, "RRE": 2}.get(key, 3)
-    text = f"{value:.{digits}f}"
-    if spread is not None:
-        text += f"±{spread:.{digits}f}"
-    return text
-
-
 def format_table(result: Dict[str, Any]) -> str:
     """The result as a plain-text table (mean ± standard deviation over seeds)."""
     n = len(result["seeds"])
@@ -857,13 +849,11 @@ def format_table(result: Dict[str, Any]) -> str:
                                    if isinstance(v, str)),
     ]  # fmt: skip
     head = ["row"] + [c.replace("ms_per_pair", "ms/pair").replace("RTE", "RTE(m)") for c in COLUMNS]
-    cells = [[result["rows"][r]["label"]] + [_fmt(result["rows"][r]["mean"][c],
-             result["rows"][r]["spread"][c], c) for c in COLUMNS] for r in ROWS]  # fmt: skip
-    widths = [max(len(x[k]) for x in cells + [head]) for k in range(len(head))]
+    cells = [[result["rows"][r]["label"]] + [format_cell(result["rows"][r]["mean"][c],
+             result["rows"][r]["spread"][c], DIGITS.get(c, 3)) for c in COLUMNS]
+             for r in ROWS]  # fmt: skip
     lines.append("")
-    for row in [head, ["-" * w for w in widths]] + cells:
-        lines.append("  ".join(x.ljust(w) if k == 0 else x.rjust(w)
-                               for k, (x, w) in enumerate(zip(row, widths))))  # fmt: skip
+    lines += format_grid(head, cells)
     for metric, steps in result.get("ordering", {}).items():
         lines.append(f"paper's order on {metric}: " + ", ".join(
             f"{s['from']}->{s['to']} {s['delta']:+.3f}"

@@ -69,7 +69,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -80,10 +79,18 @@ import torch
 from torch import Tensor
 
 from diffreg_plugin import metrics
+from diffreg_plugin._checks import check_int
 from diffreg_plugin.api import MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.bench.data import pairs3d as data3d
 from diffreg_plugin.bench.hosts.lepard import LepardHost, LepardHostLoss, make_lepard_batch
-from diffreg_plugin.bench.reporting import Progress, jsonable, paired_bootstrap
+from diffreg_plugin.bench.reporting import (
+    Progress,
+    format_cell,
+    format_grid,
+    jsonable,
+    paired_bootstrap,
+    summarize_seeds,
+)
 from diffreg_plugin.bench.training import warmup_cosine
 from diffreg_plugin.config import Config
 from diffreg_plugin.geometry import extract_matches, icp_refine, interpolate_flow, ransac_procrustes
@@ -113,6 +120,9 @@ TASKS: Dict[str, Tuple[Tuple[str, str], ...]] = {
     "rigid3d": (("3DMatch-like", "3dmatch"), ("3DLoMatch-like", "3dlomatch")),
     "nonrigid3d": (("4DMatch-like", "4dmatch"), ("4DLoMatch-like", "4dlomatch")),
 }
+
+#: Decimals per metric in the printed tables (3 for the others).
+DIGITS = {"ms_per_pair": 0, "matches": 1, "RRE": 1}
 
 #: Row keys in table order (labels depend on the config, see :func:`row_labels`).
 ROWS = ("host", "backbone", "steps1", "stepsk", "best4", "best8", "warm", "baseline")
@@ -183,9 +193,7 @@ class Registration3DConfig(Config):
         for name in ("points", "superpoints", "train_pairs", "test_pairs", "iterations",
                      "batch_size", "steps", "warm_steps", "ransac_iterations", "knn",
                      "cpd_max_points", "cpd_iterations"):  # fmt: skip
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name}: expected an int >= 1, got {value!r}")
+            check_int(name, getattr(self, name))
         if self.superpoints < 4 or self.points < self.superpoints:
             raise ValueError(
                 f"superpoints: expected 4 <= superpoints <= points, got {self.superpoints} "
@@ -579,20 +587,6 @@ def metric_columns(task: str) -> Tuple[str, ...]:
     return ("NFMR", "IR", "EPE", "AccS", "AccR", "Outlier", "matches", "ms_per_pair")
 
 
-def _summary(per_seed: Sequence[Dict[str, Optional[float]]]) -> Dict[str, Dict[str, Any]]:
-    """Mean and spread (sample standard deviation; None for one value) of each metric."""
-    mean: Dict[str, Any] = {}
-    spread: Dict[str, Any] = {}
-    for key in per_seed[0]:
-        values = [s[key] for s in per_seed]
-        if any(v is None for v in values):
-            mean[key] = spread[key] = None
-            continue
-        mean[key] = float(np.mean(values))
-        spread[key] = float(statistics.stdev(values)) if len(values) > 1 else None
-    return {"mean": mean, "spread": spread}
-
-
 def train_models(
     task: str,
     cfg: Registration3DConfig,
@@ -835,7 +829,7 @@ def _run(
                 row: {
                     "label": labels[row],
                     "per_seed": per_seed[name][row],
-                    **_summary(per_seed[name][row]),
+                    **summarize_seeds(per_seed[name][row]),
                     "per_pair": per_pair[name][row],
                 }
                 for row in ROWS
@@ -899,16 +893,6 @@ def ordering(result: Dict[str, Any], resamples: int = 1000) -> Dict[str, Any]:
     return checks
 
 
-def _fmt(value: Optional[float], spread: Optional[float], key: str, seeds: int) -> str:
-    if value is None:
-        return "n/a"
-    digits = {"ms_per_pair": 0, "matches": 1, "RRE": 1}.get(key, 3)
-    text = f"{value:.{digits}f}"
-    if seeds > 1 and spread is not None:
-        text += f"±{spread:.{digits}f}"
-    return text
-
-
 def format_table(
     result: Dict[str, Any], rows: Sequence[str] = ROWS, title: Optional[str] = None
 ) -> str:
@@ -929,20 +913,15 @@ def format_table(
     for name, block in result["sets"].items():
         table = block["rows"]
         cells = [[table[r]["label"]] + [
-            _fmt(table[r]["mean"][c], table[r]["spread"][c], c, n) for c in cols
+            format_cell(table[r]["mean"][c], table[r]["spread"][c], DIGITS.get(c, 3))
+            for c in cols
         ] for r in rows]  # fmt: skip
         head = ["row"] + [c.replace("ms_per_pair", "ms/pair") for c in cols]
-        widths = [max(len(x[k]) for x in cells + [head]) for k in range(len(head))]
         lines.append("")
         lines.append(
             f"{name}: {block['pairs']} test pairs, mean overlap {block['overlap_mean']:.2f}"
         )
-        lines.append("  ".join(h.ljust(w) if k == 0 else h.rjust(w)
-                               for k, (h, w) in enumerate(zip(head, widths))))  # fmt: skip
-        lines.append("  ".join("-" * w for w in widths))
-        for row in cells:
-            lines.append("  ".join(x.ljust(w) if k == 0 else x.rjust(w)
-                                   for k, (x, w) in enumerate(zip(row, widths))))  # fmt: skip
+        lines += format_grid(head, cells)
         order = result.get("ordering", {}).get(name)
         if order:
             lines.append(f"order on {order['metric']} (paired bootstrap 95 % CI over the pairs):")
