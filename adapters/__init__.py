@@ -7,6 +7,7 @@ from diffreg_plugin.adapters.eloftr import ELoFTRAdapter
 from diffreg_plugin.adapters.generic import GenericAdapter
 from diffreg_plugin.adapters.kornia_loftr import KorniaLoFTRAdapter, set_train_mode
 from diffreg_plugin.adapters.lepard import LepardAdapter
+from diffreg_plugin.adapters.lightglue import LightGlueAdapter
 from diffreg_plugin.adapters.matr2d3d import Matr2D3DAdapter
 
 from diffreg_plugin.adapter import Adapter, HostCheckError, TapData, bind_arguments
@@ -18,6 +19,7 @@ __all__ = [
     "HostCheckError",
     "KorniaLoFTRAdapter",
     "LepardAdapter",
+    "LightGlueAdapter",
     "Matr2D3DAdapter",
     "TapData",
     "bind_arguments",

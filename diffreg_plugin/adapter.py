@@ -100,6 +100,8 @@ class Adapter(abc.ABC):
     Class attributes (instances may override them, e.g. a configurable tap name):
         name: the registry name, used in messages.
         taps: dotted submodule names to hook ("" = the host itself).
+        input_taps: submodules whose call inputs :meth:`observe` sees before they run (e.g. the
+            host's own input dict, read before the tapped submodule needs it); empty by default.
         expected_params: tap name -> parameter names its ``forward`` must accept, in this
             relative order; checked by :meth:`check_host` before anything is mutated.
         loss_key: the key under which :meth:`inject_loss` reports the diffusion loss.
@@ -111,6 +113,7 @@ class Adapter(abc.ABC):
 
     name: ClassVar[str] = "adapter"
     taps: tuple[str, ...] = ()
+    input_taps: tuple[str, ...] = ()
     loss_key: str = "loss_diffreg"  # where inject_loss reports the detached diffusion loss
     expected_params: Mapping[str, tuple[str, ...]] = {}
 
@@ -128,6 +131,9 @@ class Adapter(abc.ABC):
             expected = tuple(self.expected_params.get(tap, ()))
             if expected:
                 check_signature(module, expected, where=f"{self.name} adapter tap {tap!r}")
+
+    def observe(self, tap: str, module: nn.Module, args: tuple, kwargs: dict) -> None:  # noqa: B027
+        """Called with the inputs of each ``input_taps`` submodule before it runs (optional)."""
 
     def active(self, tap: str, training: bool) -> bool:
         """Whether the hook at ``tap`` should act in this mode.

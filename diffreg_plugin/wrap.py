@@ -203,6 +203,10 @@ def wrap(
     adapter = _resolve_adapter(adapter, adapter_options)
     adapter.check_host(host)
     taps = {name: resolve_submodule(host, name, what="tap") for name in dict.fromkeys(adapter.taps)}
+    input_taps = {
+        name: resolve_submodule(host, name, what="input tap")
+        for name in dict.fromkeys(adapter.input_taps)
+    }
     loss_mod, loss_name = _resolve_loss_module(host, loss_module, head)
 
     # every check passed: from here on the host is mutated (rolled back on failure)
@@ -218,6 +222,9 @@ def wrap(
         host.add_module(HEAD_NAME, head)
         handles = state.handles
         handles.append(host.register_forward_pre_hook(_ForwardStart(state)))
+        for name, module in input_taps.items():
+            hook = _InputHook(state, name)
+            handles.append(module.register_forward_pre_hook(hook, with_kwargs=True))
         for name, module in taps.items():
             hook = _TapHook(state, name)
             handles.append(module.register_forward_hook(hook, with_kwargs=True))
@@ -392,6 +399,17 @@ class _TapHook:
             sample = state.head.sample(cond, state.num_steps, **options)
         state.last_sample = sample
         return state.adapter.write_back(sample, tap, module, args, kwargs, output, mode)
+
+
+class _InputHook:
+    def __init__(self, state: WrapState, tap: str) -> None:
+        self.state = state
+        self.tap = tap
+
+    def __call__(self, module: nn.Module, args: tuple, kwargs: dict) -> None:
+        state = self.state
+        if (state.train_mode if module.training else state.eval_mode) != "off":
+            state.adapter.observe(self.tap, module, args, kwargs)
 
 
 class _LossHook:
