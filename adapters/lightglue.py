@@ -44,7 +44,20 @@ from diffreg_plugin.adapter import Adapter, HostCheckError, TapData, bind_argume
 from diffreg_plugin.api import SampleOutput
 from diffreg_plugin.registry import ADAPTERS
 
-__all__ = ["LightGlueAdapter", "gt_matches_from_homography", "log_assignment_with_dustbin"]
+__all__ = [
+    "LightGlueAdapter",
+    "gt_assignment",
+    "gt_matches_from_homography",
+    "log_assignment_with_dustbin",
+]
+
+
+def gt_assignment(gt_matches0: Tensor, N: int) -> Tensor:
+    """(B, M) partner indices (negative = none) as a 0/1 matrix (B, M, N), float32."""
+    B, M = gt_matches0.shape
+    target = gt_matches0.new_zeros(B, M, N + 1, dtype=torch.float32)
+    index = torch.where(gt_matches0 >= 0, gt_matches0, N).long()
+    return target.scatter_(2, index[..., None], 1.0)[..., :N]
 
 
 def log_assignment_with_dustbin(matrix: Tensor) -> Tensor:
@@ -244,10 +257,7 @@ class LightGlueAdapter(Adapter):
             )
         if bool((gt >= N).any()):
             raise ValueError(f"data[{self.gt_key!r}]: an index is >= N = {N}")
-        gt = gt.to(device)
-        target = torch.zeros(B, M, N + 1, device=device)
-        target.scatter_(2, torch.where(gt >= 0, gt, N)[..., None].long(), 1.0)
-        return target[..., :N]
+        return gt_assignment(gt.to(device), N)
 
     def write_back(
         self,
