@@ -139,3 +139,11 @@ def test_use_plugin_without_the_plugin_says_how_to_install():
     if done.returncode == 0:
         pytest.skip("the example plug-in is installed in this environment")
     assert done.returncode == 1 and "pip install examples/plugin_package" in done.stderr
+
+
+def test_wrap_lightglue():
+    out = run_example("wrap_lightglue.py")
+    loss = re.search(r"trained the head 6 steps on a frozen LightGlue \((\w+) weights\), last "
+                     r"diffusion loss ([0-9.]+)", out)  # fmt: skip
+    assert loss and math.isfinite(float(loss.group(2))), out
+    assert re.search(r"LightGlue alone: \d+ matches; with the head \(2 steps\): \d+ matches", out)
