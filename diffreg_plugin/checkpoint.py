@@ -33,6 +33,7 @@ from typing import Any, Dict, Mapping, Optional, Tuple, Union
 import torch
 from torch import nn
 
+from diffreg_plugin._io import atomic_path
 from diffreg_plugin.api import MatchingMatrixDenoiser
 from diffreg_plugin.registry import DENOISERS
 
@@ -147,8 +148,8 @@ def save_modules(
         "metadata": json.dumps(meta),
     }
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(payload, path)
+    with atomic_path(path) as tmp:
+        torch.save(payload, tmp)
     return path
 
 

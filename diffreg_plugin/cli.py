@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any, Callable, Optional, Sequence, TextIO
@@ -49,10 +50,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     from diffreg_plugin.registry import PluginError  # light: no torch, no entry-point listing
 
     try:
+        _check_paths(args)
         return _exit_code(args.handler(args))
-    except PluginError as exc:
+    except (PluginError, ValueError, OSError, ImportError) as exc:
+        if isinstance(exc, BrokenPipeError):
+            return _closed_stdout()
         _error(str(exc))
         return EXIT_ERROR
+    except KeyboardInterrupt:
+        _error("interrupted")
+        return 130
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -148,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run the end-to-end demo and write its outputs to a folder.",
     )
     demo.add_argument("--quick", action="store_true", help="small sizes, for a smoke test")
-    demo.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    demo.add_argument("--seed", type=_seed, default=0, help="random seed (default: 0)")
     demo.add_argument(
         "--out",
         type=Path,
@@ -180,7 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     task.add_argument("--quick", action="store_true", help="tiny sizes and 1 seed, for CI")
     task.add_argument(
         "--seeds",
-        type=int,
+        type=_seed,
         nargs="+",
         default=None,
         metavar="S",
@@ -273,7 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
     register.add_argument(
         "--no-icp", action="store_true", help="rigid: keep the RANSAC pose (no ICP refinement)"
     )
-    register.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    register.add_argument("--seed", type=_seed, default=0, help="random seed (default: 0)")
     register.set_defaults(handler=_cmd_register)
 
     match = commands.add_parser(
@@ -315,7 +322,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="resize so that the long side is at most N pixels, keeping the aspect ratio "
         "(0 = keep the size; default: 320, near the scale the shipped weights were trained at)",
     )
-    match.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    match.add_argument("--seed", type=_seed, default=0, help="random seed (default: 0)")
     match.add_argument(
         "--out",
         type=Path,
@@ -448,6 +455,41 @@ def _lazy_main(
             raise
         _error(f"{command} is not available in this installation ({module} is missing)")
         return None
+
+
+def _check_paths(args: argparse.Namespace) -> None:
+    """Output paths of the bench commands, checked before any work (ValueError naming them)."""
+    from diffreg_plugin._io import check_output_dir, check_output_path
+
+    out = getattr(args, "out", None)
+    if out is None or args.handler in (_cmd_register, _cmd_match):  # they check their own
+        return
+    if args.handler in (_cmd_bench_ops, _cmd_bench_scale):
+        check_output_path(out, "--out", (".json",))
+    else:
+        check_output_dir(out, "--out")
+    if getattr(args, "cache", None) is not None:
+        check_output_dir(args.cache, "--cache")
+
+
+def _closed_stdout() -> int:
+    """The reader of our stdout went away (``diffreg plugins | head``): end quietly."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # Python's final flush must not raise again
+    except (OSError, ValueError):
+        pass
+    return 0
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer seed, got {text!r}") from None
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"expected a seed in [0, 2**63), got {value}")
+    return value
 
 
 def _positive_int(text: str) -> int:

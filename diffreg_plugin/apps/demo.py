@@ -23,7 +23,6 @@ permutation problem (:func:`main_permutation`).
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 from typing import Any, Dict, List
@@ -31,6 +30,7 @@ from typing import Any, Dict, List
 import numpy as np
 import torch
 
+from diffreg_plugin._io import write_json
 from diffreg_plugin.bench.data import permutation
 from diffreg_plugin.bench.reporting import jsonable, summarize_seeds
 
@@ -69,7 +69,7 @@ def main_permutation(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "bench_permutation.json"
-    path.write_text(json.dumps({"seed": seed, "quick": args.quick, **result}, indent=1))
+    write_json(path, {"seed": seed, "quick": args.quick, **result})
     print(f"wrote {path}")
     return 0
 
@@ -228,7 +228,7 @@ def main(args: argparse.Namespace) -> int:
         torch.set_num_threads(previous)
     report["wall_clock_s"] = time.perf_counter() - start
     path = out / "demo_3d.json"
-    path.write_text(json.dumps(jsonable(report), indent=1))
+    write_json(path, jsonable(report))
     written = [path]
     try:
         from diffreg_plugin.bench import figures

@@ -42,6 +42,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from diffreg_plugin._io import atomic_path, check_output_path
 from diffreg_plugin.apps import WEIGHTS_DIR
 
 __all__ = [
@@ -350,18 +351,18 @@ def write_matches(result: Dict[str, Any], path: Union[str, Path]) -> Path:
     suffix = path.suffix.lower()
     if suffix not in (".txt", ".npz"):
         raise ValueError(f"--matches: expected a .txt or .npz file, got {str(path)!r}")
-    path.parent.mkdir(parents=True, exist_ok=True)
     kpts0 = np.asarray(result["kpts0"], dtype=np.float64).reshape(-1, 2)
     kpts1 = np.asarray(result["kpts1"], dtype=np.float64).reshape(-1, 2)
     score = np.asarray(result["score"], dtype=np.float64).reshape(-1)
-    if suffix == ".npz":
-        np.savez(
-            path, kpts0=kpts0, kpts1=kpts1, score=score,
-            image0_hw=np.asarray(result["hw0"]), image1_hw=np.asarray(result["hw1"]),
-        )  # fmt: skip
-    else:
-        rows = np.concatenate([kpts0, kpts1, score[:, None]], axis=1)
-        np.savetxt(path, rows, fmt="%.3f %.3f %.3f %.3f %.6f", header=" ".join(MATCH_COLUMNS))
+    with atomic_path(path) as tmp:
+        if suffix == ".npz":
+            np.savez(
+                tmp, kpts0=kpts0, kpts1=kpts1, score=score,
+                image0_hw=np.asarray(result["hw0"]), image1_hw=np.asarray(result["hw1"]),
+            )  # fmt: skip
+        else:
+            rows = np.concatenate([kpts0, kpts1, score[:, None]], axis=1)
+            np.savetxt(tmp, rows, fmt="%.3f %.3f %.3f %.3f %.6f", header=" ".join(MATCH_COLUMNS))
     return path
 
 
@@ -425,8 +426,8 @@ def draw_matches(result: Dict[str, Any], path: Union[str, Path], title: str = ""
     ax.set_ylim(canvas.shape[0] - 0.5, -0.5)
     ax.axis("off")
     ax.set_title(title or f"{len(score)} matches", fontsize=9)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, bbox_inches="tight")
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, bbox_inches="tight")
     return path
 
 
@@ -437,11 +438,13 @@ def main(args: argparse.Namespace) -> int:
         0 with at least one match, 1 with none (outputs still written), 2 on bad input or a
         missing optional part (one line on stderr naming the argument).
     """
-    out = Path(args.out)
-    if out.suffix.lower() != ".png":
-        return _fail(f"--out: expected a .png file, got {str(out)!r}")
-    if args.matches is not None and Path(args.matches).suffix.lower() not in (".txt", ".npz"):
-        return _fail(f"--matches: expected a .txt or .npz file, got {str(args.matches)!r}")
+    inputs = (args.img0, args.img1, args.checkpoint)
+    try:  # before any work: a bad path must not cost a run
+        out = check_output_path(args.out, "--out", (".png",), protect=inputs)
+        if args.matches is not None:
+            check_output_path(args.matches, "--matches", (".txt", ".npz"), protect=(*inputs, out))
+    except ValueError as err:
+        return _fail(str(err))
     try:
         result = match_files(
             args.img0, args.img1, checkpoint_path=args.checkpoint, steps=args.steps,

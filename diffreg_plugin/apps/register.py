@@ -15,6 +15,7 @@ from typing import Any, Dict, Optional, Tuple
 import numpy as np
 import torch
 
+from diffreg_plugin._io import atomic_path, check_output_path, write_text
 from diffreg_plugin.apps import WEIGHTS_DIR
 from diffreg_plugin.bench.data import pairs3d as data3d
 from diffreg_plugin.bench.hosts.lepard import make_lepard_batch
@@ -226,10 +227,10 @@ def write_registration(result: Dict[str, Any], path: Path) -> Path:
     path = Path(path)
     if path.suffix.lower() not in (".npz", ".txt"):
         raise ValueError(f"out: expected a .npz or .txt file, got {path}")
-    path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix.lower() == ".npz":
         arrays = {k: np.asarray(v) for k, v in result.items() if k not in ("message", "note")}
-        np.savez(path, **arrays)
+        with atomic_path(path) as tmp:
+            np.savez(tmp, **arrays)
         return path
     lines = [f"# {result['message']}", f"# valid {int(result['valid'])}"]
     if "transform" in result:
@@ -241,13 +242,15 @@ def write_registration(result: Dict[str, Any], path: Path) -> Path:
     else:
         lines.append("# fx fy fz (flow of each source point)")
         lines += [" ".join(f"{v:.9g}" for v in row) for row in result["flow"]]
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return write_text(path, "\n".join(lines) + "\n")
 
 
 def main_register(args: Any) -> int:
     """``diffreg register SRC TGT``: print the result; exit 1 when nothing was determined."""
     try:
+        if args.out is not None:  # before any work: a bad path must not cost a run
+            check_output_path(args.out, "--out", (".npz", ".txt"),
+                              protect=(args.src, args.tgt, args.checkpoint))  # fmt: skip
         src = data3d.load_point_cloud(args.src)
         tgt = data3d.load_point_cloud(args.tgt)
         previous = torch.get_num_threads()

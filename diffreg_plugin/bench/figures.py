@@ -18,6 +18,8 @@ from typing import Any, Dict, Optional, Sequence
 
 import numpy as np
 
+from diffreg_plugin._io import atomic_path
+
 __all__ = ["bar_chart", "correspondences", "trajectory"]
 
 _HINT = "figures need matplotlib: pip install 'diffreg-plugin[bench3d]' (or pip install matplotlib)"
@@ -38,7 +40,8 @@ def _figure(width: float, height: float):
 def _save(fig: Any, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, bbox_inches="tight")
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, bbox_inches="tight")
     return path
 
 

@@ -17,13 +17,13 @@ prints the table and writes ``results/chains_<task>.json``.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 import torch
 
+from diffreg_plugin._io import write_json
 from diffreg_plugin.bench.reporting import jsonable, paired_bootstrap
 
 CHAINS = (("soft", "ddim"), ("hard", "fresh"), ("hard", "ddim"), ("soft", "fresh"))
@@ -144,7 +144,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     print(format_table(result))
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / f"chains_{args.task}.json"
-    path.write_text(json.dumps(jsonable(result), indent=1))
+    write_json(path, jsonable(result))
     print(f"wrote {path}")
     return 0
 

@@ -42,6 +42,7 @@ import torch
 from torch import Tensor, nn
 
 from diffreg_plugin import metrics
+from diffreg_plugin._io import atomic_path, write_json
 from diffreg_plugin.adapters.lightglue import (
     LightGlueAdapter,
     gt_assignment,
@@ -237,10 +238,8 @@ def build_cache(
         bar.update()
     bar.close()
     if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        partial = path.with_suffix(".tmp")
-        torch.save(items, partial)
-        partial.replace(path)  # never a half-written cache
+        with atomic_path(path) as tmp:  # never a half-written cache
+            torch.save(items, tmp)
     return items
 
 
@@ -314,10 +313,8 @@ def train_head(
             state = {"head": head.state_dict(), "optimizer": optimizer.state_dict(),
                      "scheduler": scheduler.state_dict(), "order": order.get_state(),
                      "noise": noise.get_state(), "step": done, "losses": losses}  # fmt: skip
-            Path(checkpoint).parent.mkdir(parents=True, exist_ok=True)
-            partial = Path(checkpoint).with_suffix(".tmp")
-            torch.save(state, partial)
-            partial.replace(checkpoint)
+            with atomic_path(checkpoint) as tmp:
+                torch.save(state, tmp)
     bar.close()
     head.eval()
     return {"seconds": time.perf_counter() - begin, "losses": losses, "start": start}
@@ -511,7 +508,7 @@ def run(
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / f"lightglue{suffix}.json").write_text(json.dumps(jsonable(result), indent=1))
+        (out / write_json(f"lightglue{suffix}.json"), jsonable(result))
         from diffreg_plugin.checkpoint import save_head
 
         save_head(head, out / f"lightglue_head{suffix}.pt",

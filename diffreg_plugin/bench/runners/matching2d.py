@@ -63,7 +63,6 @@ training step about 1.0-1.5 s, host alone and joint alike); ``--quick`` takes se
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import statistics
 import sys
@@ -77,6 +76,7 @@ from torch import Tensor
 
 from diffreg_plugin import metrics
 from diffreg_plugin._checks import check_tensor
+from diffreg_plugin._io import atomic_path, write_json
 from diffreg_plugin.api import LossOutput, MatchingCondition, create_denoiser
 from diffreg_plugin.bench.baselines.classical2d import (
     estimate_homography,
@@ -813,7 +813,7 @@ def write_outputs(result: Mapping[str, Any], out: Path, *, figure: bool = True,
     out.mkdir(parents=True, exist_ok=True)
     stem = "matching2d" + ("_quick" if result["quick"] else "")
     paths = {"json": out / f"{stem}.json"}
-    paths["json"].write_text(json.dumps(jsonable(result), indent=1))
+    write_json(paths["json"], jsonable(result))
     if figure:
         try:
             from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -836,7 +836,8 @@ def write_outputs(result: Mapping[str, Any], out: Path, *, figure: bool = True,
                 ax.set_ylim(0, 1)
             fig.tight_layout()
             paths["png"] = out / f"{stem}.png"
-            fig.savefig(paths["png"])
+            with atomic_path(paths["png"]) as tmp:
+                fig.savefig(tmp)
     if verbose:
         print("wrote " + ", ".join(str(p) for p in paths.values()))
     return paths

@@ -10,7 +10,6 @@ MALLOC_MMAP_THRESHOLD_=4294967296 MALLOC_TRIM_THRESHOLD_=4294967296 (``make benc
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
 from pathlib import Path
@@ -18,6 +17,7 @@ from typing import Callable
 
 import torch
 
+from diffreg_plugin._io import write_json
 from diffreg_plugin.api import MatchingCondition, create_denoiser
 from diffreg_plugin.projections import sinkhorn
 
@@ -133,6 +133,6 @@ def main(args: argparse.Namespace) -> int:
     print(format_report(result))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1))
+    write_json(out, result)
     print(f"wrote {out}")
     return 0

@@ -62,7 +62,6 @@ time of one pair from the host forward (or SIFT) to the pose.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import statistics
 import sys
@@ -76,6 +75,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from diffreg_plugin import metrics
+from diffreg_plugin._io import atomic_path, write_json
 from diffreg_plugin.api import MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.bench.data import images2d as data2d
 from diffreg_plugin.bench.hosts.matr2d3d import Matr2D3DHost, Matr2D3DHostLoss, make_matr2d3d_batch
@@ -872,7 +872,7 @@ def write_outputs(result: Dict[str, Any], out: Path, *, figure: bool = True,
     out.mkdir(parents=True, exist_ok=True)
     stem = "registration2d3d" + ("_quick" if result["quick"] else "")
     paths = {"json": out / f"{stem}.json"}
-    paths["json"].write_text(json.dumps(jsonable(result), indent=1))
+    write_json(paths["json"], jsonable(result))
     if figure:
         try:
             import matplotlib
@@ -894,7 +894,8 @@ def write_outputs(result: Dict[str, Any], out: Path, *, figure: bool = True,
                 ax.set_ylim(0, 1)
             fig.tight_layout()
             paths["png"] = out / f"{stem}.png"
-            fig.savefig(paths["png"], dpi=100)
+            with atomic_path(paths["png"]) as tmp:
+                fig.savefig(tmp, dpi=100)
             plt.close(fig)
     if verbose:
         print("wrote " + ", ".join(str(p) for p in paths.values()))

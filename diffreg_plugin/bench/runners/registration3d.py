@@ -68,7 +68,6 @@ and ``.png``.
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
@@ -80,6 +79,7 @@ from torch import Tensor
 
 from diffreg_plugin import metrics
 from diffreg_plugin._checks import check_int
+from diffreg_plugin._io import write_json
 from diffreg_plugin.api import MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.bench.data import pairs3d as data3d
 from diffreg_plugin.bench.hosts.lepard import LepardHost, LepardHostLoss, make_lepard_batch
@@ -953,7 +953,7 @@ def write_outputs(
     out.mkdir(parents=True, exist_ok=True)
     stem = f"registration3d_{result['task']}" + ("_quick" if result["quick"] else "")
     paths = {"json": out / f"{stem}.json"}
-    paths["json"].write_text(json.dumps(jsonable(result), indent=1))
+    write_json(paths["json"], jsonable(result))
     if figure:
         try:
             from diffreg_plugin.bench import figures

@@ -47,6 +47,7 @@ from typing import Any, Callable, Iterator, Optional
 import torch
 from torch import Tensor, nn
 
+from diffreg_plugin._io import write_json
 from diffreg_plugin.api import MatchingCondition, MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.projections import _masked_softmax, dual_softmax, sinkhorn
 
@@ -759,6 +760,6 @@ def main(args: argparse.Namespace) -> int:
     print(format_report(result))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1))
+    write_json(out, result)
     print(f"wrote {out}")
     return 0
