@@ -72,6 +72,13 @@ class MatchingCondition:
 
     def __post_init__(self) -> None:
         sizes: dict = {}
+        for name in ("feats0", "feats1", "mask0", "mask1", "pos0", "pos1", "prior"):
+            value = getattr(self, name)
+            if isinstance(value, Tensor) and value.is_meta:
+                raise ValueError(
+                    f"{name}: is on the meta device (shapes without data); move the condition's "
+                    "tensors to a real device first"
+                )
         check_tensor("feats0", self.feats0, ("B", "M", None), sizes=sizes, floating=True)
         check_tensor("feats1", self.feats1, ("B", "N", None), sizes=sizes, floating=True)
         check_same_device(
@@ -244,11 +251,16 @@ class DenoiserConfig(Config):
     scorer: str = "confidence"
     scorer_options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
+    BOUNDS: ClassVar[Mapping[str, tuple]] = {
+        "d_model": (1, None), "n_layers": (0, None), "n_heads": (1, None),
+        "input_scale": ("> 0", None), "sinkhorn_iters": (1, None), "rigid_eta": ("> 0", None),
+        "num_timesteps": (1, None), "focal_gamma": (0, None), "warm_start_t": (0, None),
+    }  # fmt: skip
+
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.d_model % self.n_heads:
             raise ValueError(f"d_model={self.d_model} must be divisible by n_heads={self.n_heads}")
-        if self.n_layers < 0 or self.sinkhorn_iters < 1:
-            raise ValueError("n_layers must be >= 0 and sinkhorn_iters >= 1")
         if not 0 <= self.warm_start_t < self.num_timesteps:
             raise ValueError(f"warm_start_t must lie in [0, {self.num_timesteps})")
         _check_choice("x0_update", self.x0_update, X0_UPDATES)
@@ -331,6 +343,7 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         Called by ``forward``, ``training_loss`` and ``sample`` before any work, so a wrong
         input fails clearly even when M or N is 0.
         """
+        _require_condition(cond)
         for name, feats, width in zip(("feats0", "feats1"), (cond.feats0, cond.feats1),
                                       self.feature_dims):  # fmt: skip
             if width is not None and feats.shape[-1] != width:
@@ -364,6 +377,7 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         Inside :meth:`sample` the finiteness of ``x_t`` is not read again: the sampler built
         it from checked noise / ``init`` and projected (checked) estimates.
         """
+        _require_condition(cond)
         B, M, N = cond.shape
         check_tensor("x_t", x_t, (B, M, N), floating=True)
         if not _SAMPLING.get():
@@ -377,8 +391,8 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
 
         M = 0 or N = 0 gives empty outputs.
         """
-        B, M, N = cond.shape
         self.check_step_inputs(x_t, t, cond)
+        B, M, N = cond.shape
         if M == 0 or N == 0:
             empty = x_t.new_zeros(B, M, N, dtype=torch.promote_types(x_t.dtype, torch.float32))
             return DenoiseOutput(empty, empty)
@@ -407,8 +421,9 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
             LossOutput(loss, x0_pred, t). With M = 0 or N = 0 the loss is a zero that is still
             connected to every parameter (so distributed training sees a gradient for each).
         """
-        B, M, N = cond.shape
         self.check_condition(cond)
+        _require_generator(generator)
+        B, M, N = cond.shape
         check_tensor("target", target, (B, M, N))
         if not (target.dtype == torch.bool or target.is_floating_point()):
             raise ValueError(
@@ -522,8 +537,8 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
             SampleOutput(matrix (B, M, N), timesteps (S,), trajectory or None, agreement and
             scores with K > 1). Runs without autograd. M = 0 or N = 0 gives an empty matrix.
         """
-        B, M, N = cond.shape
         self.check_condition(cond)
+        B, M, N = cond.shape
         cfg = self.config
         x0_update = cfg.x0_update if x0_update is None else x0_update
         renoise = cfg.renoise if renoise is None else renoise
@@ -534,10 +549,7 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
             raise ValueError(f"num_samples: expected an int >= 1, got {num_samples!r}")
         score_fn = self._resolve_scorer(scorer)
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise TypeError(
-                f"generator: expected a torch.Generator, got {type(generator).__name__}"
-            )
+        _require_generator(generator)
         if init is not None:
             check_tensor("init", init, (B, M, N), floating=True)
             check_finite("init", init)
@@ -721,6 +733,19 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
 def _check_choice(name: str, value: Any, choices: tuple) -> None:
     if value not in choices:
         raise ValueError(f"{name}: expected one of {choices}, got {value!r}")
+
+
+def _require_condition(cond: Any) -> None:
+    if not isinstance(cond, MatchingCondition):
+        raise TypeError(
+            f"cond: expected a MatchingCondition, got {type(cond).__name__} (build one with "
+            "MatchingCondition(feats0, feats1, mask0=..., pos0=...))"
+        )
+
+
+def _require_generator(generator: Any) -> None:
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(f"generator: expected a torch.Generator, got {type(generator).__name__}")
 
 
 def _check_unit(name: str, value: Any, closed: bool) -> None:

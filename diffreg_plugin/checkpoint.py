@@ -86,6 +86,11 @@ def _host_name(host: nn.Module) -> str:
 
 
 def _state(module: nn.Module, dtype: Optional[torch.dtype]) -> Dict[str, torch.Tensor]:
+    if dtype is not None and (not isinstance(dtype, torch.dtype) or not dtype.is_floating_point):
+        raise ValueError(
+            f"dtype: expected a floating dtype (torch.float16, torch.bfloat16, ...) or None, got "
+            f"{dtype!r}: an integer or bool dtype would destroy the weights"
+        )
     out = {}
     for key, value in module.state_dict().items():
         value = value.detach().to("cpu").clone()
@@ -208,6 +213,16 @@ def _read(path: PathLike, map_location: Any) -> dict:
         raise ValueError(f"{path}: not a readable diffreg_plugin checkpoint ({err})") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ValueError(f"{path}: not a diffreg_plugin checkpoint (no format {FORMAT!r})")
+    if not isinstance(payload.get("modules"), dict) or not payload["modules"]:
+        raise ValueError(f"{path}: not a valid checkpoint: 'modules' must be a non-empty dict")
+    try:
+        metadata = json.loads(payload.get("metadata") or "{}")
+    except (TypeError, ValueError) as err:
+        raise ValueError(
+            f"{path}: not a valid checkpoint: 'metadata' is not JSON ({err})"
+        ) from None
+    if not isinstance(metadata, dict):
+        raise ValueError(f"{path}: not a valid checkpoint: 'metadata' must be a JSON object")
     version = payload.get("version")
     if not isinstance(version, int) or version > VERSION:
         raise ValueError(
@@ -219,6 +234,23 @@ def _read(path: PathLike, map_location: Any) -> dict:
 
 def _build(path: Path, key: str, entry: dict) -> nn.Module:
     where = f"{path}: module {key!r}"
+    if not isinstance(entry, dict):
+        raise ValueError(f"{where}: not a valid checkpoint: the entry must be a dict")
+    for field, kind_of in (("config", str), ("state_dict", dict)):
+        if not isinstance(entry.get(field), kind_of):
+            raise ValueError(
+                f"{where}: not a valid checkpoint: {field!r} must be a {kind_of.__name__}"
+            )
+    bad = [k for k, v in entry["state_dict"].items() if not isinstance(v, torch.Tensor)]
+    if bad:
+        raise ValueError(f"{where}: not a valid checkpoint: {bad[0]!r} is not a tensor")
+    broken = [k for k, v in entry["state_dict"].items()
+              if v.is_floating_point() and not bool(torch.isfinite(v).all())]  # fmt: skip
+    if broken:
+        raise ValueError(
+            f"{where}: not a valid checkpoint: {len(broken)} tensor(s) hold NaN or Inf, e.g. "
+            f"{broken[0]!r} (the training diverged before the save?)"
+        )
     kind, name = entry.get("kind"), entry.get("name")
     if kind == "denoiser":
         try:
@@ -238,7 +270,8 @@ def _build(path: Path, key: str, entry: dict) -> nn.Module:
         config = config_class.from_json(entry["config"])
     except (ValueError, TypeError) as err:
         raise ValueError(
-            f"{where}: its {config_class.__name__} does not fit this version of {name!r}: {err}"
+            f"{where}: not a valid checkpoint: its {config_class.__name__} does not fit this "
+            f"version of {name!r}: {err}"
         ) from None
     module = cls(config)
     try:

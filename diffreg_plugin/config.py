@@ -5,7 +5,9 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import json
-from typing import Any, Mapping, TypeVar
+import math
+import numbers
+from typing import Any, ClassVar, Mapping, TypeVar
 
 C = TypeVar("C", bound="Config")
 
@@ -14,8 +16,51 @@ class Config:
     """Mixin for ``@dataclasses.dataclass(frozen=True)`` configs.
 
     Unknown keys raise a ``ValueError`` that suggests the closest known key, so a misspelled
-    option never passes silently.
+    option never passes silently. At construction every field declared ``int``, ``float``,
+    ``bool`` or ``str`` (or ``Optional`` of one) is checked for its type (an int is never a bool,
+    a float is finite), and the fields named in ``BOUNDS`` for their range; a subclass with its
+    own ``__post_init__`` calls ``super().__post_init__()`` first.
     """
+
+    #: field -> (low, high): the closed range of an int or float field; None = unbounded.
+    #: A float field whose low is the string "> 0" must be strictly positive.
+    BOUNDS: ClassVar[Mapping[str, tuple]] = {}
+
+    def __post_init__(self) -> None:
+        self.validate_fields()
+
+    def validate_fields(self) -> None:
+        """Raise a ValueError naming the first field of a wrong type or out of its range."""
+        owner = type(self).__name__
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "")
+            optional = kind.startswith("Optional[") and kind.endswith("]")
+            base = kind[len("Optional[") : -1] if optional else kind
+            value = getattr(self, f.name)
+            if value is None and optional:
+                continue
+            where = f"{owner}.{f.name}"
+            if base == "int":
+                if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+                    raise ValueError(f"{where}: expected an int, got {value!r}")
+            elif base == "float":
+                if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                    raise ValueError(f"{where}: expected a float, got {value!r}")
+                if not math.isfinite(value):
+                    raise ValueError(f"{where}: expected a finite float, got {value!r}")
+            elif base == "bool" and not isinstance(value, bool):
+                raise ValueError(f"{where}: expected True or False, got {value!r}")
+            elif base == "str" and not isinstance(value, str):
+                raise ValueError(f"{where}: expected a str, got {value!r}")
+            bounds = self.BOUNDS.get(f.name)
+            if bounds is not None and value is not None:
+                low, high = bounds
+                if low == "> 0":
+                    if not value > 0:
+                        raise ValueError(f"{where}: expected a value > 0, got {value!r}")
+                elif (low is not None and value < low) or (high is not None and value > high):
+                    span = f">= {low}" if high is None else f"in [{low}, {high}]"
+                    raise ValueError(f"{where}: expected a value {span}, got {value!r}")
 
     @classmethod
     def field_names(cls) -> list[str]:

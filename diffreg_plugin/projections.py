@@ -388,12 +388,12 @@ def softmax(
             return x * 0.0
         z, invalid = _exclude_invalid(x, mask0, mask1)
         out = torch.softmax(z, dim=2)  # fused; an all-excluded row comes out uniform
-        if invalid is None:
-            return out
-        # softmax's backward reads its output: zero it in place only without autograd
-        if _needs_grad(x):
-            return out.masked_fill(invalid, 0.0)
-        return out.masked_fill_(invalid, 0.0)
+        if invalid is not None:
+            # softmax's backward reads its output: zero it in place only without autograd
+            out = (
+                out.masked_fill(invalid, 0.0) if _needs_grad(x) else out.masked_fill_(invalid, 0.0)
+            )
+        return out.to(compute_dtype(logits))
 
 
 @PROJECTIONS.register("dual_softmax")
@@ -430,7 +430,8 @@ def dual_softmax(
         if out is None:
             out = torch.softmax(z, dim=1) * torch.softmax(z, dim=2)
         # the product's backward reads its inputs, not its output: in place is safe
-        return out if invalid is None else out.masked_fill_(invalid, 0.0)
+        out = out if invalid is None else out.masked_fill_(invalid, 0.0)
+        return out.to(compute_dtype(logits))
 
 
 def _dual_softmax_rows(z: Tensor, mask1: Tensor) -> Optional[Tensor]:
@@ -464,9 +465,19 @@ def _needs_grad(x: Tensor) -> bool:
 
 
 def _scaled(logits: Tensor, temperature: float) -> Tensor:
-    """``logits / temperature`` in the compute dtype (no pass over the data for T = 1)."""
+    """``logits / temperature`` in the compute dtype (no pass over the data for T = 1).
+
+    A finite input that overflows when divided (3e38 / 0.1) is divided in float64 instead, so
+    the projections stay finite for every finite input; they cast their result back.
+    """
     x = logits.to(compute_dtype(logits))
-    return x if temperature == 1.0 else x / temperature
+    if temperature == 1.0:
+        return x
+    y = x / temperature
+    if not is_tracing() and y.dtype != torch.float64 and not bool(torch.isfinite(y.sum())):
+        if not bool(torch.isfinite(y).all()):  # the sum alone may overflow: test exactly
+            y = x.double() / temperature
+    return y
 
 
 def _exclude_invalid(x: Tensor, mask0: Tensor, mask1: Tensor) -> tuple[Tensor, Optional[Tensor]]:

@@ -29,7 +29,7 @@ import torch
 from torch import Tensor, nn
 
 from diffreg_plugin.adapter import Adapter, TapData, resolve_submodule
-from diffreg_plugin.api import SampleOutput
+from diffreg_plugin.api import MatchingCondition, SampleOutput
 from diffreg_plugin.registry import ADAPTERS
 
 __all__ = [
@@ -347,6 +347,16 @@ class _TapHook:
             raise TypeError(
                 f"{state.adapter.name} adapter: extract must return TapData or None, got "
                 f"{type(tap).__name__}"
+            )
+        if not isinstance(tap.cond, MatchingCondition):
+            raise TypeError(
+                f"{state.adapter.name} adapter: extract's condition must be a "
+                f"MatchingCondition, got {type(tap.cond).__name__}"
+            )
+        if tap.target is not None and not isinstance(tap.target, Tensor):
+            raise TypeError(
+                f"{state.adapter.name} adapter: extract's target must be a (B, M, N) tensor or "
+                f"None, got {type(tap.target).__name__}"
             )
         if training:
             self._train(tap)

@@ -80,6 +80,10 @@ def shipped_weights() -> Path:
 
 
 # ----- input -------------------------------------------------------------------------------------
+#: The largest image ``load_image`` decodes (pixels); checked from the header, before decoding.
+MAX_PIXELS = 100_000_000
+
+
 def load_image(
     path: Union[str, Path], name: str = "image", resize: int = DEFAULT_RESIZE
 ) -> Tuple[Tensor, Tuple[float, float]]:
@@ -113,10 +117,16 @@ def load_image(
     if not path.is_file():
         raise ValueError(f"{name}: no such file: {path}")
     try:
-        with Image.open(path) as img:
+        with Image.open(path) as img:  # reads the header only
+            w, h = img.size
+            if w * h > MAX_PIXELS:  # before decoding: a bomb or a huge scan never fills memory
+                raise ValueError(
+                    f"{name}: {path} is {w} x {h} = {w * h / 1e6:.0f} megapixels; images above "
+                    f"{MAX_PIXELS / 1e6:.0f} megapixels are refused (downscale it first)"
+                )
             img.load()
             array = _gray_array(img)
-    except (UnidentifiedImageError, OSError, SyntaxError) as err:
+    except (UnidentifiedImageError, OSError, SyntaxError, Image.DecompressionBombError) as err:
         raise ValueError(f"{name}: {path} is not a readable image ({err})") from None
     except ValueError as err:  # e.g. NaN pixels in a float image
         raise ValueError(f"{name}: {path}: {err}") from None
@@ -144,10 +154,14 @@ def load_image(
 
 def _gray_array(img: Any) -> np.ndarray:
     """A PIL image -> (H, W) float64 in [0, 1] (palette / RGB(A) / LA to luma; 16-bit scaled)."""
-    if img.mode in ("I;16", "I;16B", "I;16L", "I"):
+    if img.mode.startswith("I;16"):
+        return np.asarray(img, dtype=np.float64) / 65535.0
+    if img.mode == "I":  # 32-bit signed: 16-bit files open as "I" too
         array = np.asarray(img, dtype=np.float64)
-        top = 65535.0 if img.mode.startswith("I;16") or array.max() > 255 else 255.0
-        return np.clip(array / top, 0.0, 1.0)
+        lo, hi = float(array.min()), float(array.max())
+        if lo >= 0 and hi <= 65535:
+            return array / (65535.0 if hi > 255 else 255.0)
+        return (array - lo) / (hi - lo)  # beyond 16 bits or negative: the values' own range
     if img.mode == "F":
         array = np.asarray(img, dtype=np.float64)
         finite = np.isfinite(array)

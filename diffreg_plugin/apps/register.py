@@ -95,6 +95,14 @@ def _prepare_cloud(name: str, points: np.ndarray) -> np.ndarray:
     return pts
 
 
+def _subsample(points: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    """At most ``count`` distinct points (seeded): repeated points would crowd the superpoints."""
+    distinct = np.unique(points, axis=0)
+    if len(distinct) < len(points):
+        points = distinct
+    return points[rng.choice(len(points), count, replace=False)] if len(points) > count else points
+
+
 def register_clouds(
     src: np.ndarray,
     tgt: np.ndarray,
@@ -142,8 +150,16 @@ def register_clouds(
     task = "nonrigid3d" if nonrigid else "rigid3d"
     modules, cfg, _ = load_pipeline(task, checkpoint_path)
     host, head = modules["host"], modules["head"]
-    c_src, c_tgt = src.mean(0), tgt.mean(0)
-    diam = [data3d.normalize_unit_diameter(p)[2] for p in (src, tgt)]
+    # Every product (diameters, Procrustes, ICP) runs on coordinates of order 1: each cloud is
+    # first taken relative to its bounding-box centre and divided by the larger extent, so
+    # clouds in any unit (1e-200 .. 1e200) register alike.
+    boxes = [0.5 * p.min(0) + 0.5 * p.max(0) for p in (src, tgt)]
+    extent = max(float(np.abs(p - b).max()) for p, b in zip((src, tgt), boxes))
+    if not np.isfinite(extent):
+        raise ValueError("src, tgt: the coordinates span more than float64 can hold")
+    unit = [(p - b) / extent for p, b in zip((src, tgt), boxes)]
+    c_src, c_tgt = (b + u.mean(0) * extent for b, u in zip(boxes, unit))  # the clouds' means
+    diam = [data3d.normalize_unit_diameter(u)[2] * extent for u in unit]
     scale = max(diam)
     note = ""
     if min(diam) < scale / 3:
@@ -152,9 +168,8 @@ def register_clouds(
             f"{diam[1]:.4g}); the weights expect two views of one object at one scale"
         )
     rng = np.random.default_rng(seed)
-    s_n, t_n = (src - c_src) / scale, (tgt - c_tgt) / scale
-    sub_s = s_n[rng.choice(len(s_n), cfg.points, replace=False)] if len(s_n) > cfg.points else s_n
-    sub_t = t_n[rng.choice(len(t_n), cfg.points, replace=False)] if len(t_n) > cfg.points else t_n
+    s_n, t_n = ((u - u.mean(0)) * (extent / scale) for u in unit)
+    sub_s, sub_t = (_subsample(p, cfg.points, rng) for p in (s_n, t_n))
     data = make_lepard_batch(
         [torch.from_numpy(sub_s).float()], [torch.from_numpy(sub_t).float()],
         num_superpoints=cfg.superpoints,
@@ -199,9 +214,14 @@ def register_clouds(
         )
     else:
         valid = len(index) > 0
-        flow = interpolate_flow(
-            torch.from_numpy(a), torch.from_numpy(b), torch.from_numpy(src)
-        ).numpy()
+        # in the normalised frame (distances of order 1), then back to the clouds' unit
+        shift = (c_tgt - c_src) / scale
+        flow = (
+            scale
+            * interpolate_flow(
+                src_c.double(), tgt_c.double() + torch.from_numpy(shift), torch.from_numpy(s_n)
+            ).numpy()
+        )
         result.update(flow=flow, valid=valid)
         if valid:
             mag = np.linalg.norm(flow, axis=1)

@@ -53,7 +53,7 @@ projection of a noisy input; no parameter sits upstream of it).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, NamedTuple, Optional
+from typing import Any, ClassVar, Mapping, NamedTuple, Optional
 
 import torch
 from torch import Tensor, nn
@@ -480,15 +480,12 @@ class Cross2D3DConfig(GenericConfig):
     position_scale: float = 4.0
     pnp_refine_steps: int = 3
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.n_freqs < 1 or self.pnp_refine_steps < 0:
-            raise ValueError(
-                f"n_freqs must be >= 1 and pnp_refine_steps >= 0, got {self.n_freqs}, "
-                f"{self.pnp_refine_steps}"
-            )
-        if not self.position_scale > 0:
-            raise ValueError(f"position_scale must be > 0, got {self.position_scale}")
+    BOUNDS: ClassVar[Mapping[str, tuple]] = {
+        **GenericConfig.BOUNDS,
+        "n_freqs": (1, None),
+        "position_scale": ("> 0", None),
+        "pnp_refine_steps": (0, None),
+    }
 
 
 @DENOISERS.register("cross2d3d")

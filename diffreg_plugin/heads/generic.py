@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Optional
+from typing import Any, ClassVar, Mapping, Optional
 
 from torch import Tensor, nn
 
@@ -95,12 +95,11 @@ class GenericConfig(DenoiserConfig):
     feat_dim: int = 64
     feat_dim1: Optional[int] = None
 
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.feat_dim < 1 or (self.feat_dim1 is not None and self.feat_dim1 < 1):
-            raise ValueError(
-                f"feat_dim/feat_dim1 must be >= 1, got {self.feat_dim}, {self.feat_dim1}"
-            )
+    BOUNDS: ClassVar[Mapping[str, tuple]] = {
+        **DenoiserConfig.BOUNDS,
+        "feat_dim": (1, None),
+        "feat_dim1": (1, None),
+    }
 
 
 @DENOISERS.register("generic")

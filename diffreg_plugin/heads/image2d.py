@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Mapping, NamedTuple, Optional, Sequence
+from typing import Any, ClassVar, Mapping, NamedTuple, Optional, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -460,6 +460,17 @@ class Image2DConfig(DenoiserConfig):
     input_projection: str = "softmax"
     input_projection_options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
+    BOUNDS: ClassVar[Mapping[str, tuple]] = {
+        **DenoiserConfig.BOUNDS,
+        "feat_dim": (1, None),
+        "agg_size": (1, None),
+        "warp_layers": (0, None),
+        "rope_base": ("> 0", None),
+        "flow_freqs": (1, None),
+        "flow_scale": ("> 0", None),
+        "logit_temperature": ("> 0", None),
+    }
+
     def __post_init__(self) -> None:
         super().__post_init__()
         if (self.d_model // self.n_heads) % 4:
@@ -467,16 +478,8 @@ class Image2DConfig(DenoiserConfig):
                 f"d_model / n_heads = {self.d_model // self.n_heads} must be divisible by 4: "
                 "each head carries x and y rotary pairs"
             )
-        if self.feat_dim < 1 or self.agg_size < 1 or self.warp_layers < 0:
-            raise ValueError(
-                f"feat_dim and agg_size must be >= 1 and warp_layers >= 0, got {self.feat_dim}, "
-                f"{self.agg_size}, {self.warp_layers}"
-            )
         if self.input_read not in INPUT_READS:
             raise ValueError(f"input_read: expected one of {INPUT_READS}, got {self.input_read!r}")
-        for name in ("rope_base", "flow_scale", "logit_temperature"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
 
 
 @DENOISERS.register("image2d")

@@ -36,7 +36,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
-from typing import NamedTuple, Optional
+from typing import ClassVar, Mapping, NamedTuple, Optional
 
 import torch
 from torch import Tensor, nn
@@ -295,6 +295,10 @@ class Rigid3DConfig(GenericConfig):
     mass_channel: bool = False
     scorer: str = "rigid_inliers"
     matchability_weight: float = 0.25
+
+    BOUNDS: ClassVar[Mapping[str, tuple]] = {
+        **GenericConfig.BOUNDS, "voxel_size": ("> 0", None),
+    }  # fmt: skip
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -247,6 +247,7 @@ class HomographyConfig(Config):
     blur_sigma: tuple[float, float] = (0.3, 1.2)
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         h, w = (int(v) for v in self.size)
         if len(self.size) != 2 or h < 8 or w < 8:
             raise ValueError(f"size: expected (H, W) with sides >= 8, got {self.size!r}")

@@ -289,7 +289,7 @@ def _read_ply(path: Path, data: bytes) -> Tuple[np.ndarray, Optional[np.ndarray]
     body = len(data) if newline < 0 else newline + 1
     fmt: Optional[str] = None
     elements: List[Tuple[str, int, List[Tuple[str, ...]]]] = []
-    for raw in data[:end].decode("latin-1").splitlines():
+    for number, raw in enumerate(data[:end].decode("latin-1").splitlines(), 1):
         tok = raw.split()
         if not tok or tok[0] in ("ply", "comment", "obj_info"):
             continue
@@ -303,9 +303,18 @@ def _read_ply(path: Path, data: bytes) -> Tuple[np.ndarray, Optional[np.ndarray]
             elif tok[0] == "property":
                 elements[-1][2].append(("scalar", tok[2], _PLY_TYPES[tok[1]]))
         except (IndexError, KeyError, ValueError):
-            raise ValueError(f"path: {path}: malformed PLY header line {raw.strip()!r}") from None
+            raise ValueError(
+                f"path: {path}: line {number}: malformed PLY header line {raw.strip()!r}"
+            ) from None
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise ValueError(f"path: {path}: unsupported PLY format {fmt!r}")
+    room = len(data) - body  # every element takes at least one byte, in any format
+    for name, count, _ in elements:
+        if count < 0 or count > room:
+            raise ValueError(
+                f"path: {path}: the PLY header declares {count} {name!r} elements, but "
+                + ("a count cannot be negative" if count < 0 else f"the body holds {room} bytes")
+            )
     cursor = _PlyCursor(data, body, fmt)
     vertices: Optional[np.ndarray] = None
     faces: Optional[np.ndarray] = None
@@ -356,18 +365,21 @@ def _read_ply(path: Path, data: bytes) -> Tuple[np.ndarray, Optional[np.ndarray]
 def _read_obj(path: Path, text: str) -> Tuple[np.ndarray, Optional[np.ndarray]]:
     verts: List[List[float]] = []
     polys: List[List[int]] = []
-    for line in text.splitlines():
-        if line.startswith("v "):
-            parts = line.split()
-            if len(parts) < 4:
-                raise ValueError(f"path: {path}: malformed OBJ vertex line {line.strip()!r}")
-            verts.append([float(parts[1]), float(parts[2]), float(parts[3])])
-        elif line.startswith("f "):
-            idx = []
-            for ref in line.split()[1:]:
-                k = int(ref.split("/")[0])
-                idx.append(k - 1 if k > 0 else len(verts) + k)  # OBJ: 1-based, negative = relative
-            polys.append(idx)
+    for number, line in enumerate(text.splitlines(), 1):
+        try:
+            if line.startswith("v "):
+                parts = line.split()
+                verts.append([float(parts[1]), float(parts[2]), float(parts[3])])
+            elif line.startswith("f "):
+                idx = []
+                for ref in line.split()[1:]:
+                    k = int(ref.split("/")[0])
+                    idx.append(k - 1 if k > 0 else len(verts) + k)  # 1-based; negative = relative
+                polys.append(idx)
+        except (IndexError, ValueError):
+            raise ValueError(
+                f"path: {path}: line {number}: malformed OBJ line {line.strip()!r}"
+            ) from None
     vertices = np.asarray(verts, dtype=np.float64).reshape(-1, 3)
     return vertices, (_fan_triangulate(polys) if polys else None)
 
@@ -384,14 +396,23 @@ def _read_off(path: Path, text: str) -> Tuple[np.ndarray, Optional[np.ndarray]]:
         head, rest = rest[0].split(), rest[1:]
     try:
         nv, nf = int(head[0]), int(head[1])
+        if nv < 0 or nf < 0 or nv + nf > len(rest):
+            raise ValueError(
+                f"path: {path}: the OFF header declares {nv} vertices and {nf} faces, but the "
+                f"file has {len(rest)} data lines"
+            )
         verts = np.asarray([ln.split()[:3] for ln in rest[:nv]], dtype=np.float64).reshape(-1, 3)
         polys = []
         for ln in rest[nv : nv + nf]:
             parts = ln.split()
             n = int(parts[0])
             polys.append([int(v) for v in parts[1 : 1 + n]])
-    except (IndexError, ValueError):
+    except IndexError:
         raise ValueError(f"path: {path}: malformed OFF file") from None
+    except ValueError as err:
+        if str(err).startswith("path:"):
+            raise
+        raise ValueError(f"path: {path}: malformed OFF file ({err})") from None
     if len(verts) != nv:
         raise ValueError(f"path: {path}: OFF file is truncated ({len(verts)} of {nv} vertices)")
     return verts, (_fan_triangulate(polys) if polys else None)

@@ -158,6 +158,7 @@ class ELoFTRHostConfig(Config):
     seed: int = 0
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         for name, low in (
             ("d_model", 4), ("n_heads", 1), ("n_layers", 0), ("agg_size", 1), ("border_rm", 0),
             ("train_pad_num_gt_min", 0), ("fine_dim", 4), ("fine_window", 3),

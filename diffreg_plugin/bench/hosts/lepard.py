@@ -305,6 +305,7 @@ class LepardHostConfig(Config):
     learn_temperature: bool = True
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.d_model < 6 or self.d_model % 6:
             raise ValueError(f"d_model={self.d_model} must be a positive multiple of 6")
         if self.n_heads < 1 or self.d_model % self.n_heads or (self.d_model // self.n_heads) % 2:

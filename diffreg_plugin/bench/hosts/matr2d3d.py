@@ -372,6 +372,7 @@ class Matr2D3DHostConfig(Config):
     depth_limit: Optional[float] = 6.0
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.d_model < 1 or self.fine_dim < 1 or self.d_model % self.n_heads:
             raise ValueError(
                 f"d_model={self.d_model} must be divisible by n_heads={self.n_heads}; widths >= 1"

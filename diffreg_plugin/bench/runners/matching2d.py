@@ -193,6 +193,7 @@ class Matching2DConfig(Config):
     data_seed: int = 1234
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         if self.size < 32 or self.size % 32:
             raise ValueError(f"size: expected a multiple of 32, got {self.size}")
         for name in ("batch_size", "iterations", "test_pairs", "steps", "warm_steps", "bootstrap"):

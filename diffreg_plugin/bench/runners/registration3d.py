@@ -190,6 +190,7 @@ class Registration3DConfig(Config):
     data_seed: int = 0
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         for name in ("points", "superpoints", "train_pairs", "test_pairs", "iterations",
                      "batch_size", "steps", "warm_steps", "ransac_iterations", "knn",
                      "cpd_max_points", "cpd_iterations"):  # fmt: skip
