@@ -132,7 +132,6 @@ def main(args: argparse.Namespace) -> int:
     result = run(quick=args.quick, repeats=args.repeats)
     print(format_report(result))
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     write_json(out, result)
     print(f"wrote {out}")
     return 0

@@ -759,7 +759,6 @@ def main(args: argparse.Namespace) -> int:
     )
     print(format_report(result))
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     write_json(out, result)
     print(f"wrote {out}")
     return 0
