@@ -508,7 +508,7 @@ def run(
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / write_json(f"lightglue{suffix}.json"), jsonable(result))
+        write_json(out / f"lightglue{suffix}.json", jsonable(result))
         from diffreg_plugin.checkpoint import save_head
 
         save_head(head, out / f"lightglue_head{suffix}.pt",
