@@ -35,7 +35,7 @@ import statistics
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, ClassVar, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -122,6 +122,14 @@ class LightGlueBenchConfig(Config):
     warm_steps: int = 2
     ransac_px: float = 3.0
     seed: int = 0
+
+    BOUNDS: ClassVar[Mapping[str, tuple]] = {
+        **{k: (1, None) for k in ("base_side", "max_keypoints", "train_pairs", "test_pairs",
+                                  "iterations", "batch_size", "checkpoint_every", "d_model",
+                                  "n_layers", "n_heads", "steps", "warm_steps")},
+        "gt_px": ("> 0", None), "lr": ("> 0", None), "ransac_px": ("> 0", None),
+        "warmup": (0, None), "warm_t": (0, 999), "seed": (0, None),
+    }  # fmt: skip
 
 
 QUICK = dict(size=(128, 160), base_side=200, max_keypoints=96, train_pairs=6, test_pairs=4,
