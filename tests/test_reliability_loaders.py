@@ -20,7 +20,7 @@ PLY_XYZ = "property float x\nproperty float y\nproperty float z\nend_header\n"
         ("neg.ply", ("ply\nformat binary_little_endian 1.0\nelement vertex -1\n" + PLY_XYZ).encode()
          + struct.pack("<3f", 1, 2, 3), "declares -1 'vertex' elements, but a count cannot"),
         ("huge.ply", ("ply\nformat binary_little_endian 1.0\nelement vertex 1000000000\n"
-                      + PLY_XYZ).encode() + struct.pack("<3f", 1, 2, 3), "the body holds 12 bytes"),
+                      + PLY_XYZ).encode() + struct.pack("<3f", 1, 2, 3), "holds only 12 bytes"),
         ("huge_ascii.ply", ("ply\nformat ascii 1.0\nelement vertex 99999\n" + PLY_XYZ
                             + "1 2 3\n").encode(), "declares 99999 'vertex' elements"),
         ("header.ply", b"ply\nformat ascii 1.0\nelement vertex x\nend_header\n",

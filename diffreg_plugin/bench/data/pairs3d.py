@@ -313,7 +313,12 @@ def _read_ply(path: Path, data: bytes) -> Tuple[np.ndarray, Optional[np.ndarray]
         if count < 0 or count > room:
             raise ValueError(
                 f"path: {path}: the PLY header declares {count} {name!r} elements, but "
-                + ("a count cannot be negative" if count < 0 else f"the body holds {room} bytes")
+                + (
+                    "a count cannot be negative"
+                    if count < 0
+                    else f"the body holds only {room} bytes: "
+                    "the file is truncated or its header is wrong"
+                )
             )
     cursor = _PlyCursor(data, body, fmt)
     vertices: Optional[np.ndarray] = None
