@@ -399,7 +399,15 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         tokens = self.embed(self.project_noisy(x_t, cond, t), t, cond)
         tokens = self.transformer(tokens, cond)
         logits = self.logits(tokens, cond)
+        offset = self.logit_offset(x_t, t, cond)
+        if offset is not None:
+            logits = logits + offset
         return DenoiseOutput(self.project(logits, cond), logits)
+
+    def logit_offset(self, x_t: Tensor, t: Tensor, cond: MatchingCondition) -> Optional[Tensor]:
+        """A term (B, M, N) added to the logits before the projection, read directly from
+        ``x_t`` (B, M, N) at ``t`` (B,) (e.g. its per-entry log-likelihood ratio); None here."""
+        return None
 
     def training_loss(
         self,

@@ -21,8 +21,10 @@ from diffreg_plugin.heads.image2d import (
     Image2DConfig,
     Image2DDenoiser,
     backward_warp,
+    diagonal_mean,
     expected_flow,
     grid_positions,
+    noise_aware_logits,
     noise_aware_read,
 )
 from diffreg_plugin.registry import DENOISERS, EMBEDDINGS
@@ -472,3 +474,77 @@ def test_reads_the_noisy_matrix_through_the_warp():
     train(head, g, informative=False, t_high=300)
     assert accuracy(head, g, t=100, informative=False) > 0.8
     assert accuracy(head, g, t=950, informative=False) < 0.2  # nothing to read at T
+
+
+# ----- the likelihood skip (read_skip) ---------------------------------------------------------
+def test_noise_aware_logits_is_the_read_before_its_softmax():
+    g = torch.Generator().manual_seed(0)
+    x_t = torch.randn(2, 6, 5, generator=g)
+    ab = torch.tensor([0.3, 0.9], dtype=torch.float64)
+    llr = noise_aware_logits(x_t, ab)
+    # the read is a softmax of the same logits plus a slot at log n
+    slot = torch.full((2, 6, 1), math.log(5.0))
+    expected = torch.softmax(torch.cat([llr, slot], dim=-1), dim=-1)[..., :5]
+    torch.testing.assert_close(noise_aware_read(x_t, ab), expected)
+    assert float(noise_aware_logits(x_t, torch.ones(2, dtype=torch.float64)).abs().max()) <= 50.0
+
+
+def test_read_skip_config_and_parameters():
+    assert create_denoiser("image2d", **SMALL).read_weight is None  # shipped weights load as is
+    head = create_denoiser("image2d", read_skip=True, read_skip_bins=4, **SMALL)
+    torch.testing.assert_close(head.read_weight.detach(), torch.ones(4))
+    with pytest.raises(ValueError, match="read_skip needs"):
+        Image2DConfig(read_skip=True, input_read="projection")
+    with pytest.raises(ValueError, match="read_skip_bins"):
+        Image2DConfig(read_skip=True, read_skip_bins=0)
+
+
+def test_read_skip_copies_a_clean_input_at_t0():
+    """An untrained head with the skip returns a noise-free 0/1 input at t = 0 (the head
+    without it cannot: its input reaches the logits only through the expected flows)."""
+    torch.manual_seed(0)
+    head = create_denoiser("image2d", read_skip=True, **SMALL).eval()
+    cond = grid_cond(2, (4, 4), (4, 5))
+    x0 = torch.zeros(2, 16, 20)
+    perm = torch.randperm(20)[:12]
+    x0[:, torch.arange(12), perm] = 1.0  # 12 matched rows, 4 unmatched
+    t = torch.zeros(2, dtype=torch.long)
+    x_t = q_sample(x0, t, schedule=head.schedule, generator=torch.Generator().manual_seed(1)).x_t
+    out = head(x_t, t, cond).matrix
+    assert bool(((out > 0.5) == x0.bool()).all())
+
+
+def test_diagonal_mean_pools_a_translation():
+    """Entries of a translation's matrix average to 1 over their same-displacement neighbours;
+    off-flow entries stay 0; radius 0 is the identity; invalid entries are left out."""
+    h, w = 4, 5
+    s = torch.zeros(1, h * w, h * w)
+    for y in range(h):
+        for x in range(w - 1):
+            s[0, y * w + x, y * w + x + 1] = 1.0
+    pooled = diagonal_mean(s, (h, w), (h, w), 1)
+    assert float(pooled[0, 6, 7]) == 1.0 and float(pooled[0, 6, 8]) == 0.0
+    assert torch.equal(diagonal_mean(s, (h, w), (h, w), 0), s)
+    valid = torch.ones(1, h * w, h * w, dtype=torch.bool)
+    valid[0, 0] = False  # row 0 invalid: its (garbage) value never enters a mean
+    garbage = s.clone()
+    garbage[0, 0] = 1e6
+    torch.testing.assert_close(
+        diagonal_mean(garbage, (h, w), (h, w), 1, valid)[0, 1:],
+        diagonal_mean(s, (h, w), (h, w), 1, valid)[0, 1:],
+    )
+    with pytest.raises(ValueError, match="radius"):
+        diagonal_mean(s, (h, w), (h, w), -1)
+
+
+def test_read_skip_radius_adds_the_pooled_weights():
+    head = create_denoiser("image2d", read_skip=True, read_skip_radius=1, **SMALL)
+    assert head.vote_weight is not None and head.vote_weight.shape == (10,)
+    assert create_denoiser("image2d", read_skip=True, **SMALL).vote_weight is None
+    with pytest.raises(ValueError, match="read_skip_radius"):
+        Image2DConfig(read_skip=True, read_skip_radius=-1)
+    cond = grid_cond(2, (4, 4), (4, 5))
+    t = torch.tensor([0, 500])
+    out = head(torch.randn(2, 16, 20), t, cond)
+    out.matrix.sum().backward()
+    assert head.vote_weight.grad is not None and bool(torch.isfinite(head.vote_weight.grad).all())

@@ -23,7 +23,10 @@ Stages, for one denoise step from the noisy matrix ``E_t`` (B, M, N), M = h0 w0,
    cell learns where its features landed.
 5. an interleaved self/cross transformer of aggregated attention layers, 2D RoPE in the self
    layers (``agg_size=1``: full attention, for small grids).
-6. logits ``<W0 f0, W1 f1> / sqrt(d)`` times a learnable inverse temperature (init 1 / 0.5).
+6. logits ``<W0 f0, W1 f1> / sqrt(d)`` times a learnable inverse temperature (init 1 / 0.5);
+   with ``read_skip``, plus ``w_t`` times the per-entry log-likelihood ratio of ``E_t``
+   (:func:`noise_aware_logits`, ``w_t`` learnable per noise level), so what the input says
+   reaches the logits without passing through the flow's expectations.
 7. projection: dual softmax by default (see :class:`Image2DConfig`).
 
 Stages 2-4 are the registered embedding ``grid_warp`` (:class:`GridWarpEmbedding`, below).
@@ -51,7 +54,9 @@ __all__ = [
     "BackwardWarp",
     "expected_flow",
     "grid_positions",
+    "diagonal_mean",
     "grid_sizes",
+    "noise_aware_logits",
     "GridFlow",
     "GridWarpEmbedding",
     "Image2DConfig",
@@ -296,6 +301,76 @@ def noise_aware_read(
     return p
 
 
+def noise_aware_logits(x_t: Tensor, alpha_bar: Tensor, clamp: float = 50.0) -> Tensor:
+    """Per-entry log-likelihood ratio of "E0 = 1" against "E0 = 0" given a Gaussian-noised entry.
+
+    ``log N(x; sqrt(ab), 1 - ab) - log N(x; 0, 1 - ab) = (sqrt(ab) x - ab / 2) / (1 - ab)``: the
+    logits of :func:`noise_aware_read` before its softmax, per entry instead of per row, so it
+    keeps all of a row's evidence (several peaks stay several peaks). Exact for the "gaussian"
+    noise model, an approximation for "rigid".
+
+    Args:
+        x_t: noisy matrix, (B, M, N).
+        alpha_bar: alpha bar of each item's timestep, (B,).
+        clamp: the ratio is clamped to ``[-clamp, clamp]`` (at t = 0 it reaches about 1e4;
+            50 already saturates any softmax it enters, and stays finite in half precision).
+
+    Returns:
+        (B, M, N) in ``promote_types(x_t.dtype, float32)``.
+    """
+    cdtype = torch.promote_types(x_t.dtype, torch.float32)
+    ab = alpha_bar.to(device=x_t.device, dtype=torch.float64)
+    var = (1.0 - ab).clamp_min(1e-12)
+    slope = (ab.sqrt() / var).to(cdtype)[:, None, None]
+    offset = (ab / (2.0 * var)).to(cdtype)[:, None, None]
+    return (x_t.to(cdtype) * slope - offset).clamp_(-clamp, clamp)
+
+
+def diagonal_mean(
+    s: Tensor,
+    hw0: Sequence[int],
+    hw1: Sequence[int],
+    radius: int = 1,
+    valid: Optional[Tensor] = None,
+) -> Tensor:
+    """Mean of a matrix over the neighbours that share each entry's displacement.
+
+    ``out[i, j] = mean over offsets d in [-radius, radius]^2 of s[i + d, j + d]`` (cell ``i + d``
+    of the source grid, ``j + d`` of the target grid; terms outside either grid or invalid are
+    left out of the mean): under a locally constant flow the neighbours of a match are matches
+    with the same displacement, so a per-entry log-likelihood averaged this way keeps its mean
+    and loses noise (about ``2 radius + 1`` times less standard deviation).
+
+    Args:
+        s: (B, M, N), M = h0 w0, N = h1 w1 (row-major grids).
+        hw0, hw1: the grid sizes.
+        radius: half-width of the square neighbourhood (0 = ``s`` itself).
+        valid: (B, M, N) bool, entries that count; None = all.
+
+    Returns:
+        (B, M, N), ``s``'s dtype; 0 where no term is valid.
+    """
+    h0, w0, h1, w1 = _check_matrix(s, hw0, hw1)
+    B = s.shape[0]
+    if radius < 0:
+        raise ValueError(f"radius must be >= 0, got {radius}")
+    w = s.new_ones(s.shape) if valid is None else valid.to(s.dtype)
+    r = int(radius)
+    pad = (r, r) * 4  # w1, h1, w0, h0
+    sp = F.pad((s * w).reshape(B, h0, w0, h1, w1), pad)
+    wp = F.pad(w.reshape(B, h0, w0, h1, w1), pad)
+    total = s.new_zeros(B, h0, w0, h1, w1)
+    count = s.new_zeros(B, h0, w0, h1, w1)
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            y, x = r + dy, r + dx
+            index = (slice(None), slice(y, y + h0), slice(x, x + w0), slice(y, y + h1),
+                     slice(x, x + w1))  # fmt: skip
+            total += sp[index]
+            count += wp[index]
+    return (total / count.clamp_min(1.0)).reshape(B, h0 * w0, h1 * w1)
+
+
 def standardize(feats: Tensor, mask: Optional[Tensor] = None, eps: float = 1e-5) -> Tensor:
     """Per-image, per-channel standardisation over the valid cells: (B, L, C) -> (B, L, C).
 
@@ -430,6 +505,21 @@ class Image2DConfig(DenoiserConfig):
         ``input_scale * E_t``).
     input_projection / input_projection_options: the registered projection of the
         "projection" read; "softmax" (each source cell a distribution over target cells).
+    read_skip: add ``w_t *`` the per-entry log-likelihood ratio of ``E_t``
+        (:func:`~noise_aware_logits`) to the output logits, ``w_t``
+        a learnable weight for each of ``read_skip_bins`` equal bins of the timestep (init 1:
+        the Bayes combination of the head's logits with the likelihood of its input). Without
+        it the input reaches the logits only through the grid warp, whose expected flows are
+        sharp only for one-hot rows, and the logits hold no position: on the image2d bench
+        (seed 0) the head kept 35 of 175 ground-truth matches of a noise-free input (t = 0)
+        and at t >= 300 returned what it returns from pure noise. Needs the "noise_aware"
+        read. False (the default) keeps the shipped weights loadable.
+    read_skip_bins: number of timestep bins of ``w_t`` (1 = one weight for every t).
+    read_skip_radius: r; with ``read_skip`` and r > 0, also add ``v_t *`` the ratio averaged
+        over the ``(2 r + 1)^2`` neighbours with the same displacement
+        (:func:`~diagonal_mean`; ``v_t`` learnable per bin,
+        init 1): a locally smooth flow's evidence pooled, readable at noise levels where one
+        entry says little. 0 = off.
 
     The output projection defaults to "dual_softmax" at temperature 1 (the learnable logit
     temperature takes its role): it is ELoFTR's own coarse projection, so a refined matrix
@@ -459,6 +549,9 @@ class Image2DConfig(DenoiserConfig):
     input_read: str = "noise_aware"
     input_projection: str = "softmax"
     input_projection_options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    read_skip: bool = False
+    read_skip_bins: int = 10
+    read_skip_radius: int = 0
 
     BOUNDS: ClassVar[Mapping[str, tuple]] = {
         **DenoiserConfig.BOUNDS,
@@ -469,6 +562,8 @@ class Image2DConfig(DenoiserConfig):
         "flow_freqs": (1, None),
         "flow_scale": ("> 0", None),
         "logit_temperature": ("> 0", None),
+        "read_skip_bins": (1, None),
+        "read_skip_radius": (0, None),
     }
 
     def __post_init__(self) -> None:
@@ -480,6 +575,8 @@ class Image2DConfig(DenoiserConfig):
             )
         if self.input_read not in INPUT_READS:
             raise ValueError(f"input_read: expected one of {INPUT_READS}, got {self.input_read!r}")
+        if self.read_skip and self.input_read != "noise_aware":
+            raise ValueError("read_skip needs input_read='noise_aware' (a per-entry likelihood)")
 
 
 @DENOISERS.register("image2d")
@@ -512,6 +609,11 @@ class Image2DDenoiser(MatchingMatrixDenoiser):
         self.out1 = nn.Linear(d, d, bias=False)
         # log of the inverse temperature: positive by construction.
         self.log_logit_scale = nn.Parameter(torch.tensor(-math.log(cfg.logit_temperature)))
+        # weights of the likelihood skip per timestep bin (init 1); only with read_skip, so
+        # checkpoints without it load unchanged
+        self.read_weight = nn.Parameter(torch.ones(cfg.read_skip_bins)) if cfg.read_skip else None
+        pooled = cfg.read_skip and cfg.read_skip_radius > 0
+        self.vote_weight = nn.Parameter(torch.ones(cfg.read_skip_bins)) if pooled else None
 
     # ----- reading the noisy matrix -------------------------------------------------------------
     def project_noisy(
@@ -533,6 +635,22 @@ class Image2DDenoiser(MatchingMatrixDenoiser):
         elif cfg.input_projection == "sinkhorn":
             kwargs.setdefault("iters", cfg.sinkhorn_iters)
         return self._input_projection(x_t * cfg.input_scale, cond.mask0, cond.mask1, **kwargs)
+
+    def logit_offset(self, x_t: Tensor, t: Tensor, cond: MatchingCondition) -> Optional[Tensor]:
+        """With ``read_skip``: ``w_t`` times the log-likelihood ratio of ``x_t`` (B, M, N) at
+        ``t`` (B,) (plus ``v_t`` times its neighbourhood mean with ``read_skip_radius``),
+        (B, M, N); None without it."""
+        if self.read_weight is None:
+            return None
+        bins = self.read_weight.shape[0]
+        index = (t * bins).div(self.config.num_timesteps, rounding_mode="floor").clamp(0, bins - 1)
+        llr = noise_aware_logits(x_t, self.schedule.alpha_bar(t))
+        offset = llr * self.read_weight[index].to(llr.dtype)[:, None, None]
+        if self.vote_weight is not None:
+            hw0, hw1 = grid_sizes(cond)
+            pooled = diagonal_mean(llr, hw0, hw1, self.config.read_skip_radius, cond.pair_mask)
+            offset = offset + pooled * self.vote_weight[index].to(llr.dtype)[:, None, None]
+        return offset
 
     def _projection_kwargs(self) -> dict:
         kwargs = super()._projection_kwargs()

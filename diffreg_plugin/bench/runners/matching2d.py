@@ -149,7 +149,10 @@ class Matching2DConfig(Config):
     test_pairs: held-out homography pairs.
     host: :class:`~diffreg_plugin.bench.hosts.eloftr.ELoFTRHostConfig` overrides (its seed is
         the run's seed).
-    head_d_model, head_layers, head_heads: the ``image2d`` head.
+    head_d_model, head_layers, head_heads: the ``image2d`` head. head_read_skip,
+        head_read_skip_radius: its ``read_skip`` / ``read_skip_radius`` (the likelihood of the
+        noisy input added to the logits, pooled over same-displacement neighbours; without it
+        the head ignored its input above t of about 200 and more steps could not help).
     steps: the k of Diff-Reg(steps=k). warm_steps, warm_t: the warm starts (host matrix and
         remedy). gt_t: the noise level of the GT diagnostic (its steps are ``warm_steps``).
     remedy_prob: share of training items whose diffusion input is the noised host matrix.
@@ -175,6 +178,8 @@ class Matching2DConfig(Config):
     head_d_model: int = 64
     head_layers: int = 4
     head_heads: int = 4
+    head_read_skip: bool = True
+    head_read_skip_radius: int = 1
     steps: int = 4
     warm_steps: int = 2
     warm_t: int = 300
@@ -374,9 +379,11 @@ def build_host(cfg: Matching2DConfig, seed: int) -> ELoFTRHost:
 
 def build_head(cfg: Matching2DConfig, seed: int, remedy: bool = False) -> Image2DDenoiser:
     """The ``image2d`` head (or the remedy's, same architecture and initial weights)."""
+    radius = cfg.head_read_skip_radius if cfg.head_read_skip else 0
     options = dict(feat_dim=host_config(cfg, seed).d_model, d_model=cfg.head_d_model,
                    n_layers=cfg.head_layers, n_heads=cfg.head_heads, agg_size=1,
-                   warm_start_t=cfg.warm_t)  # fmt: skip
+                   warm_start_t=cfg.warm_t, read_skip=cfg.head_read_skip,
+                   read_skip_radius=radius)  # fmt: skip
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(10_000 + seed)
         if remedy:
