@@ -186,8 +186,10 @@ def test_one_line_for_errors_raised_inside_a_command(tmp_path, capsys):
 
 
 def test_an_upper_case_suffix_is_kept(tmp_path):
-    result = {"message": "m", "valid": True, "src_corr": np.zeros((1, 3)),
-              "tgt_corr": np.zeros((1, 3)), "score": np.zeros(1), "flow": np.zeros((2, 3))}  # fmt: skip
+    result = {
+        "message": "m", "valid": True, "src_corr": np.zeros((1, 3)), "tgt_corr": np.zeros((1, 3)),
+        "score": np.zeros(1), "flow": np.zeros((2, 3)),
+    }  # fmt: skip
     path = register_app.write_registration(result, tmp_path / "R.NPZ")
     assert path.name == "R.NPZ" and sorted(p.name for p in tmp_path.iterdir()) == ["R.NPZ"]
     assert np.load(path)["flow"].shape == (2, 3)
