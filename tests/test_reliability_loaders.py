@@ -29,6 +29,10 @@ PLY_XYZ = "property float x\nproperty float y\nproperty float z\nend_header\n"
         ("huge.off", b"OFF\n99999999 0 0\n1 2 3\n", "the file has 1 data lines"),
         ("vertex.obj", b"v 1 2 3\nv 1 2\n", "line 2: malformed OBJ line 'v 1 2'"),
         ("face.obj", b"v 1 2 3\nf 1 x 3\n", "line 2: malformed OBJ line 'f 1 x 3'"),
+        ("vertex.off", b"OFF\n3 1 0\n0 0 0\n1 x 0\n0 1 0\n3 0 1 2\n", "line 4: malformed OFF"),
+        ("face.off", b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 q\n", "line 6: malformed OFF"),
+        ("data.xyz", b"x y z\n1 2 3\n4 5 6\n7 8 abc\n", "line 4: not three numbers"),
+        ("short.xyz", b"1 2 3\n4 5\n", "line 2: expected x y z"),
     ],
 )  # fmt: skip
 def test_mesh_headers_and_parse_errors_name_the_file(tmp_path, name, data, message):

@@ -390,8 +390,9 @@ def _read_obj(path: Path, text: str) -> Tuple[np.ndarray, Optional[np.ndarray]]:
 
 
 def _read_off(path: Path, text: str) -> Tuple[np.ndarray, Optional[np.ndarray]]:
-    lines = [ln.split("#")[0].strip() for ln in text.splitlines()]
-    lines = [ln for ln in lines if ln]
+    numbered = [(k, ln.split("#")[0].strip()) for k, ln in enumerate(text.splitlines(), 1)]
+    numbered = [(k, ln) for k, ln in numbered if ln]
+    lines = [ln for _, ln in numbered]
     if not lines or not lines[0].upper().startswith("OFF"):
         raise ValueError(f"path: {path} is not an OFF file (no 'OFF' header)")
     # Some files (ModelNet) glue the counts onto the header: "OFF490 518 0".
@@ -399,6 +400,7 @@ def _read_off(path: Path, text: str) -> Tuple[np.ndarray, Optional[np.ndarray]]:
     rest = lines[1:]
     if not head:
         head, rest = rest[0].split(), rest[1:]
+    current = (0, "")  # the data line being parsed, for the error message
     try:
         nv, nf = int(head[0]), int(head[1])
         if nv < 0 or nf < 0 or nv + nf > len(rest):
@@ -406,18 +408,26 @@ def _read_off(path: Path, text: str) -> Tuple[np.ndarray, Optional[np.ndarray]]:
                 f"path: {path}: the OFF header declares {nv} vertices and {nf} faces, but the "
                 f"file has {len(rest)} data lines"
             )
-        verts = np.asarray([ln.split()[:3] for ln in rest[:nv]], dtype=np.float64).reshape(-1, 3)
+        first = len(lines) - len(rest)  # index of the first data line in ``numbered``
+        rows = []
+        for k, ln in enumerate(rest[:nv]):
+            current = numbered[first + k]
+            values = ln.split()[:3]
+            if len(values) < 3:
+                raise ValueError("expected x y z")
+            rows.append([float(v) for v in values])
+        verts = np.asarray(rows, dtype=np.float64).reshape(-1, 3)
         polys = []
-        for ln in rest[nv : nv + nf]:
+        for k, ln in enumerate(rest[nv : nv + nf]):
+            current = numbered[first + nv + k]
             parts = ln.split()
             n = int(parts[0])
             polys.append([int(v) for v in parts[1 : 1 + n]])
-    except IndexError:
-        raise ValueError(f"path: {path}: malformed OFF file") from None
-    except ValueError as err:
+    except (IndexError, ValueError) as err:
         if str(err).startswith("path:"):
             raise
-        raise ValueError(f"path: {path}: malformed OFF file ({err})") from None
+        where = f"line {current[0]}: " if current[0] else ""
+        raise ValueError(f"path: {path}: {where}malformed OFF file ({err})") from None
     if len(verts) != nv:
         raise ValueError(f"path: {path}: OFF file is truncated ({len(verts)} of {nv} vertices)")
     return verts, (_fan_triangulate(polys) if polys else None)
@@ -445,14 +455,19 @@ def _read_stl(path: Path, data: bytes) -> Tuple[np.ndarray, Optional[np.ndarray]
 
 def _read_xyz(path: Path, text: str) -> np.ndarray:
     rows = []
-    for line in text.splitlines():
+    for number, line in enumerate(text.splitlines(), 1):
         parts = line.split("#")[0].replace(",", " ").replace(";", " ").split()
         if len(parts) < 3:
+            if rows and parts:  # a short line inside the data (blank lines pass)
+                raise ValueError(f"path: {path}: line {number}: expected x y z, got {line!r}")
             continue  # blank, comment, or a PTS point count
         try:
             rows.append([float(parts[0]), float(parts[1]), float(parts[2])])
         except ValueError:
-            continue  # a header line such as "x y z"
+            if rows:  # before the data a line such as "x y z" is a header; after, an error
+                raise ValueError(
+                    f"path: {path}: line {number}: not three numbers: {line.strip()!r}"
+                ) from None
     return np.asarray(rows, dtype=np.float64).reshape(-1, 3)
 
 
