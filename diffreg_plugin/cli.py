@@ -315,12 +315,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="coarse confidence threshold in [0, 1] (default: the host's, 0.2)",
     )
     match.add_argument(
+        "--matcher",
+        choices=("auto", "reference", "disk-lightglue"),
+        default="auto",
+        help="reference: the ELoFTR-style host + image2d head (shipped weights); disk-lightglue: "
+        "pretrained DISK + LightGlue (the lightglue extra), refined by a head when one is "
+        "shipped or given; auto (default): disk-lightglue when its weights are installed",
+    )
+    match.add_argument(
         "--resize",
         type=int,
-        default=320,  # match2d.DEFAULT_RESIZE: the shipped weights were trained on 160 px crops
+        default=None,
         metavar="N",
         help="resize so that the long side is at most N pixels, keeping the aspect ratio "
-        "(0 = keep the size; default: 320, near the scale the shipped weights were trained at)",
+        "(0 = keep the size; default: 320 for the reference matcher, near the scale its "
+        "weights were trained at, 640 for disk-lightglue)",
     )
     match.add_argument("--seed", type=_seed, default=0, help="random seed (default: 0)")
     match.add_argument(
