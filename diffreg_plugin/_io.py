@@ -12,7 +12,8 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import tempfile
+import secrets
+import stat
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any, Union
@@ -33,12 +34,17 @@ def atomic_path(path: PathLike) -> Iterator[Path]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix.lower(),
-                                dir=path.parent)  # fmt: skip
-    os.close(fd)
-    tmp = Path(name)
+    while True:  # a fresh name; created with mode 0o666 minus the umask, as open() would
+        tmp = path.parent / f".{path.name}.{secrets.token_hex(4)}.tmp{path.suffix.lower()}"
+        try:
+            os.close(os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
+            break
+        except FileExistsError:
+            continue
     try:
         yield tmp
+        if path.exists():  # a replaced file keeps its permissions
+            os.chmod(tmp, stat.S_IMODE(path.stat().st_mode))
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

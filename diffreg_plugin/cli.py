@@ -308,6 +308,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     match.add_argument("--no-head", action="store_true", help="the host's own matches only")
     match.add_argument(
+        "--refine",
+        action="store_true",
+        help="disk-lightglue: refine LightGlue's matches with the shipped head (off by default: "
+        "on the bench it adds matches at a lower precision)",
+    )
+    match.add_argument(
         "--threshold",
         type=float,
         default=None,

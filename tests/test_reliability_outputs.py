@@ -193,3 +193,18 @@ def test_an_upper_case_suffix_is_kept(tmp_path):
     path = register_app.write_registration(result, tmp_path / "R.NPZ")
     assert path.name == "R.NPZ" and sorted(p.name for p in tmp_path.iterdir()) == ["R.NPZ"]
     assert np.load(path)["flow"].shape == (2, 3)
+
+
+def test_written_files_get_the_usual_permissions(tmp_path):
+    import os
+    import stat
+
+    umask = os.umask(0)
+    os.umask(umask)
+    fresh = write_json(tmp_path / "new.json", {})
+    assert stat.S_IMODE(fresh.stat().st_mode) == 0o666 & ~umask  # not mkstemp's 0o600
+    kept = tmp_path / "kept.json"
+    kept.write_text("{}")
+    kept.chmod(0o640)
+    write_json(kept, {"a": 1})
+    assert stat.S_IMODE(kept.stat().st_mode) == 0o640

@@ -357,7 +357,8 @@ def match_files(
 # ----- DISK + LightGlue (the lightglue extra) ----------------------------------------------------
 #: Matchers of ``diffreg match``; "auto" = "disk-lightglue" when its weights are installed.
 MATCHERS = ("auto", "reference", "disk-lightglue")
-#: The head shipped for DISK + LightGlue, used when present (see weights/README.md).
+#: The head shipped for DISK + LightGlue, used with ``refine`` (see weights/README.md): it
+#: adds matches at a lower precision (README, "Measured so far"), so it is off by default.
 LIGHTGLUE_HEAD = "lightglue_disk.pt"
 
 
@@ -380,18 +381,17 @@ def match_files_lightglue(
     checkpoint_path: Optional[Union[str, Path]] = None,
     steps: Optional[int] = None,
     warm: bool = False,
-    no_head: bool = False,
+    refine: bool = False,
     seed: int = 0,
     resize: int = 640,
     max_keypoints: int = 2048,
 ) -> Dict[str, Any]:
-    """Match two image files with pretrained DISK + LightGlue, refined by a head if one is given.
+    """Match two image files with pretrained DISK + LightGlue, refined by a head on request.
 
     The head is ``checkpoint_path`` (a :func:`~diffreg_plugin.checkpoint.save_head` file of a
-    ``generic`` head trained by ``diffreg bench lightglue``), else the shipped
-    :data:`LIGHTGLUE_HEAD` when present; without either (or with ``no_head``) LightGlue's own
-    matches are returned. Same result dict as :func:`match_files` (``score`` = LightGlue's
-    matching score).
+    ``generic`` head trained by ``diffreg bench lightglue``), or with ``refine`` the shipped
+    :data:`LIGHTGLUE_HEAD`; otherwise LightGlue's own matches are returned. Same result dict
+    as :func:`match_files` (``score`` = LightGlue's matching score).
     """
     from diffreg_plugin.bench.hosts.lightglue import load_extractor, load_lightglue
     from diffreg_plugin.bench.runners.lightglue import detect, lightglue_data
@@ -402,12 +402,11 @@ def match_files_lightglue(
         raise ValueError(f"--steps: expected an int >= 1, got {steps!r}")
     image0, scale0 = load_image(path0, "IMG0", resize)
     image1, scale1 = load_image(path1, "IMG1", resize)
-    shipped = WEIGHTS_DIR / LIGHTGLUE_HEAD
     head_path = checkpoint_path if checkpoint_path is not None else (
-        shipped if shipped.is_file() else None)  # fmt: skip
-    head = None if no_head or head_path is None else load_head(head_path, map_location="cpu")
+        WEIGHTS_DIR / LIGHTGLUE_HEAD if refine else None)  # fmt: skip
+    head = None if head_path is None else load_head(head_path, map_location="cpu")
     if warm and head is None:
-        raise ValueError("--warm: needs a head (--checkpoint PATH); there is none to refine with")
+        raise ValueError("--warm: needs a head to refine with (--refine or --checkpoint PATH)")
     extractor = load_extractor("disk")
     matcher = load_lightglue("disk", depth_confidence=-1, width_confidence=-1, flash=False)
     start = time.perf_counter()
@@ -431,7 +430,7 @@ def match_files_lightglue(
     pairs, score = out["matches"][0], out["scores"][0]
     m0, m1 = k0[pairs[:, 0]], k1[pairs[:, 1]]
     if head is None:
-        mode = "DISK + LightGlue" + ("" if no_head else " (no head shipped; --checkpoint PATH)")
+        mode = "DISK + LightGlue"
     else:
         how = f"warm start t={head.config.warm_start_t}" if warm else "from noise"
         mode = f"DISK + LightGlue + head, {how}, {k} step(s)"
@@ -555,12 +554,19 @@ def main(args: argparse.Namespace) -> int:
     if matcher == "auto":
         matcher = "disk-lightglue" if lightglue_available() else "reference"
     try:
+        if getattr(args, "refine", False) and matcher != "disk-lightglue":
+            raise ValueError(
+                "--refine: only with --matcher disk-lightglue (the reference "
+                "matcher refines by default; --no-head turns it off)"
+            )
         if matcher == "disk-lightglue":
             if args.threshold is not None:
                 raise ValueError("--threshold: LightGlue applies its own filter threshold (0.1)")
+            if args.no_head and (args.refine or args.checkpoint is not None):
+                raise ValueError("--no-head: contradicts --refine / --checkpoint")
             result = match_files_lightglue(
                 args.img0, args.img1, checkpoint_path=args.checkpoint, steps=args.steps,
-                warm=args.warm, no_head=args.no_head, seed=args.seed,
+                warm=args.warm, refine=args.refine, seed=args.seed,
                 resize=640 if args.resize is None else args.resize,
             )  # fmt: skip
         else:
