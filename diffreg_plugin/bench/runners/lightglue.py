@@ -190,7 +190,7 @@ def lightglue_data(k0: Tensor, d0: Tensor, k1: Tensor, d1: Tensor, size_wh: Tens
 
 
 @torch.no_grad()
-def host_condition(matcher: nn.Module, data: dict) -> MatchingCondition:
+def tap_condition(matcher: nn.Module, data: dict) -> MatchingCondition:
     """What the ``lightglue`` adapter reads at its tap for one call of the frozen host."""
     adapter = LightGlueAdapter()
     adapter.check_host(matcher)
@@ -237,7 +237,7 @@ def build_cache(
     for pair in pairs:
         k0, d0 = detect(extractor, pair["image0"], cfg.max_keypoints)
         k1, d1 = detect(extractor, pair["image1"], cfg.max_keypoints)
-        cond = host_condition(matcher, lightglue_data(k0, d0, k1, d1, size_wh))
+        cond = tap_condition(matcher, lightglue_data(k0, d0, k1, d1, size_wh))
         gt = gt_matches_from_homography(k0[None], k1[None], pair["H_0to1"], cfg.gt_px)[0]
         items.append({
             "desc0": cond.feats0[0].half(), "desc1": cond.feats1[0].half(),
