@@ -57,6 +57,7 @@ from diffreg_plugin.projections import dual_softmax
 
 __all__ = [
     "CoarseTransformer",
+    "canonical_frame",
     "LepardHost",
     "LepardHostConfig",
     "LepardHostLoss",
@@ -70,6 +71,7 @@ __all__ = [
 ]
 
 INPUT_FEATURES = ("ppf", "xyz")
+POSITION_FRAMES = ("raw", "pca")
 
 
 # ----- data ---------------------------------------------------------------------------------------
@@ -290,6 +292,10 @@ class LepardHostConfig(Config):
     input_features: "ppf" (rotation-invariant, default) or "xyz" (the neighbours' offsets scaled
         by the item's neighbourhood size: orientation-dependent).
     voxel_size: rotary voxel size in the data's units (about the superpoint spacing).
+    position_frame: where the transformer's rotary codes are computed: "raw" (the data's own
+        axes, as Lepard; codes change when a cloud rotates) or "pca" (each cloud in its own
+        principal-axis frame, :func:`canonical_frame`: with the rotation-invariant "ppf"
+        inputs the whole host is then invariant to a rotation of either cloud).
     confidence_threshold: threshold of ``Matching.get_match`` (Lepard: 0.2).
     temperature: initial dual-softmax temperature; learn_temperature: make it a parameter.
     """
@@ -300,6 +306,7 @@ class LepardHostConfig(Config):
     knn: int = 16
     input_features: str = "ppf"
     voxel_size: float = 0.08
+    position_frame: str = "raw"
     confidence_threshold: float = 0.2
     temperature: float = 0.5
     learn_temperature: bool = True
@@ -317,6 +324,10 @@ class LepardHostConfig(Config):
         if self.input_features not in INPUT_FEATURES:
             raise ValueError(
                 f"input_features: expected one of {INPUT_FEATURES}, got {self.input_features!r}"
+            )
+        if self.position_frame not in POSITION_FRAMES:
+            raise ValueError(
+                f"position_frame: expected one of {POSITION_FRAMES}, got {self.position_frame!r}"
             )
         check_positive("voxel_size", self.voxel_size)
         check_positive("temperature", self.temperature)
@@ -425,10 +436,15 @@ class CoarseTransformer(nn.Module):
         voxel_size: rotary voxel size in the data's units.
     """
 
-    def __init__(self, d_model: int, n_heads: int, n_layers: int, voxel_size: float) -> None:
+    def __init__(
+        self, d_model: int, n_heads: int, n_layers: int, voxel_size: float, frame: str = "raw"
+    ) -> None:
         super().__init__()
+        if frame not in POSITION_FRAMES:
+            raise ValueError(f"frame: expected one of {POSITION_FRAMES}, got {frame!r}")
         self.d_model = d_model
         self.voxel_size = check_positive("voxel_size", voxel_size)
+        self.frame = frame
         self.layers = InterleavedTransformer(d_model, n_heads, n_layers)
 
     def forward(
@@ -462,6 +478,8 @@ class CoarseTransformer(nn.Module):
         if T is not None:
             R, t = T
             src_pos = s_pcd @ R.transpose(1, 2) + t.transpose(1, 2)
+        elif self.frame == "pca":  # each cloud in its own principal-axis frame
+            src_pos, t_pcd = canonical_frame(s_pcd, src_mask), canonical_frame(t_pcd, tgt_mask)
         origin1 = _masked_centroid(t_pcd, tgt_mask)
         origin0 = origin1 if T is not None else _masked_centroid(src_pos, src_mask)
         src_pe = rotary_3d(src_pos, self.d_model, self.voxel_size, origin0).to(src_feat.dtype)
@@ -597,7 +615,7 @@ class LepardHost(nn.Module):
         self.pe_type = "rotary"
         self.backbone = PointEncoder(cfg.d_model, cfg.knn, cfg.input_features)
         self.coarse_transformer = CoarseTransformer(
-            cfg.d_model, cfg.n_heads, cfg.n_layers, cfg.voxel_size
+            cfg.d_model, cfg.n_heads, cfg.n_layers, cfg.voxel_size, cfg.position_frame
         )
         self.coarse_matching = Matching(
             cfg.d_model, cfg.confidence_threshold, cfg.temperature, cfg.learn_temperature
@@ -762,6 +780,36 @@ def _masked_standardise(x: Tensor, valid: Tensor, dim: Any, eps: float = 1e-5) -
     mean = (x * w).sum(dim, keepdim=True) / count
     var = (((x - mean) * w) ** 2).sum(dim, keepdim=True) / count
     return (x - mean) * torch.rsqrt(var + eps)
+
+
+def canonical_frame(points: Tensor, mask: Tensor) -> Tensor:
+    """Each item's points in its own principal-axis frame: a rotation-invariant layout.
+
+    The valid points are centred on their centroid and expressed in the eigenvectors of their
+    covariance (largest variance first); each axis is signed so that the third moment along it
+    is positive, and the last axis completes a right-handed frame. A rotation (and translation)
+    of an item leaves the result unchanged, except where two variances tie or a third moment
+    vanishes (symmetric shapes), where the axes are not determined.
+
+    Args:
+        points: (B, L, 3). mask: (B, L) bool, True = valid.
+
+    Returns:
+        (B, L, 3) in the points' dtype; invalid points are mapped like the valid ones.
+    """
+    dtype = points.dtype
+    x = points.double()
+    w = mask[..., None].double()
+    centred = x - (x * w).sum(1, keepdim=True) / w.sum(1, keepdim=True).clamp_min(1.0)
+    cov = (centred * w).transpose(1, 2) @ centred / w.sum(1)[..., None].clamp_min(1.0)
+    _, vectors = torch.linalg.eigh(cov)  # ascending eigenvalues
+    axes = vectors.flip(-1)  # (B, 3, 3): columns = axes, largest variance first
+    local = centred @ axes
+    skew = ((local**3) * w).sum(1)  # (B, 3)
+    sign = torch.where(skew < 0, -1.0, 1.0).to(axes.dtype)
+    axes = axes * sign[:, None, :]
+    axes[..., 2] = torch.linalg.cross(axes[..., 0], axes[..., 1])  # right-handed
+    return (centred @ axes).to(dtype)
 
 
 def _masked_centroid(points: Tensor, mask: Tensor) -> Tensor:

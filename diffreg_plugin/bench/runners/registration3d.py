@@ -147,6 +147,8 @@ class Registration3DConfig(Config):
     iterations, batch_size, lr, warmup: Adam with linear warm-up and cosine decay, gradient
     clipping at 1; the same for host alone and joint training.
     d_model, n_heads, host_layers, knn, voxel_size: the host (and the head's width).
+    host_frame: the host's ``position_frame`` ("raw" as Lepard, or "pca": invariant to a
+    rotation of either cloud).
     head_layers: attention layers of the head. match_radius: coarse ground-truth radius.
     head_self_condition, head_matchability: the head's ``self_condition`` and
     ``matchability_weight``; None = the head's default.
@@ -171,6 +173,7 @@ class Registration3DConfig(Config):
     d_model: int = 72
     n_heads: int = 4
     host_layers: int = 4
+    host_frame: str = "raw"
     head_layers: int = 4
     head_self_condition: Optional[float] = None
     head_matchability: Optional[float] = None
@@ -336,7 +339,7 @@ def build_host(cfg: Registration3DConfig, seed: int) -> LepardHost:
         torch.manual_seed(seed)
         return LepardHost(
             d_model=cfg.d_model, n_heads=cfg.n_heads, n_layers=cfg.host_layers, knn=cfg.knn,
-            voxel_size=cfg.voxel_size,
+            voxel_size=cfg.voxel_size, position_frame=cfg.host_frame,
         )  # fmt: skip
 
 

@@ -1,0 +1,62 @@
+"""Issue 13 groundwork: the Lepard-style host made invariant to rotations of either cloud."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from diffreg_plugin.bench.hosts.lepard import (
+    LepardHost,
+    LepardHostConfig,
+    canonical_frame,
+    make_lepard_batch,
+    random_transform,
+)
+
+
+def clouds(seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    src = (
+        torch.randn(300, 3, generator=g) * torch.tensor([1.0, 0.6, 0.3])
+        + 0.2 * torch.rand(300, 3, generator=g) ** 2
+    )  # anisotropic and skewed: the principal axes and their signs are determined
+    tgt = src[:250] + 0.01 * torch.randn(250, 3, generator=g)
+    return src, tgt
+
+
+def moved(points: torch.Tensor, seed: int) -> torch.Tensor:
+    T = random_transform(180.0, 2.0, generator=torch.Generator().manual_seed(seed))
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def test_canonical_frame_is_rotation_invariant():
+    src, _ = clouds()
+    mask = torch.ones(1, len(src), dtype=torch.bool)
+    base = canonical_frame(src[None].double(), mask)
+    for seed in range(5):
+        other = canonical_frame(moved(src, seed)[None].double(), mask)
+        torch.testing.assert_close(other, base, atol=1e-5, rtol=0)  # float32 inputs
+    axes_det = torch.linalg.det(torch.linalg.lstsq(src[None].double() - src.double().mean(0),
+                                                   base).solution)  # fmt: skip
+    assert torch.allclose(axes_det, torch.ones(1, dtype=torch.float64))  # a rotation, no flip
+
+
+@pytest.mark.parametrize("frame, invariant", [("pca", True), ("raw", False)])
+def test_host_output_under_rotations_of_either_cloud(frame, invariant):
+    torch.manual_seed(0)
+    host = LepardHost(LepardHostConfig(d_model=48, n_heads=4, n_layers=2, position_frame=frame))
+    host.eval()
+    src, tgt = clouds()
+    with torch.no_grad():
+        base = host(make_lepard_batch([src], [tgt], num_superpoints=32))["conf_matrix_pred"]
+        out = host(make_lepard_batch([moved(src, 1)], [moved(tgt, 2)], num_superpoints=32))
+    diff = float((out["conf_matrix_pred"] - base).abs().max())
+    if invariant:
+        assert diff < 1e-4
+    else:
+        assert diff > 1e-3  # the raw frame's rotary codes see the rotation
+
+
+def test_position_frame_is_validated():
+    with pytest.raises(ValueError, match="position_frame"):
+        LepardHostConfig(position_frame="obb")
