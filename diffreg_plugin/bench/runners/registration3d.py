@@ -71,7 +71,7 @@ import dataclasses
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Callable, ClassVar, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -144,6 +144,8 @@ class Registration3DConfig(Config):
     points: points per view. superpoints: coarse superpoints per view (farthest point sampling).
     train_pairs: training pairs (shared by every learned row). test_pairs: pairs per test set.
     train_overlap: overlap range of the training pairs (covers both test presets).
+    train_rotation_deg, test_rotation_deg: rigid task: the largest rotation between the views
+    of a training / test pair (180 = the whole of SO(3)).
     iterations, batch_size, lr, warmup: Adam with linear warm-up and cosine decay, gradient
     clipping at 1; the same for host alone and joint training.
     d_model, n_heads, host_layers, knn, voxel_size: the host (and the head's width).
@@ -166,6 +168,8 @@ class Registration3DConfig(Config):
     train_pairs: int = 1024
     test_pairs: int = 100
     train_overlap: Tuple[float, float] = (0.1, 1.0)
+    train_rotation_deg: float = 60.0
+    test_rotation_deg: float = 60.0
     iterations: int = 600
     batch_size: int = 8
     lr: float = 2e-3
@@ -192,8 +196,14 @@ class Registration3DConfig(Config):
     cpd_iterations: int = 50
     data_seed: int = 0
 
+    BOUNDS: ClassVar[Mapping[str, tuple]] = {
+        "train_rotation_deg": (0, 180), "test_rotation_deg": (0, 180),
+    }  # fmt: skip
+
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.host_frame not in ("raw", "pca"):
+            raise ValueError(f"host_frame: expected 'raw' or 'pca', got {self.host_frame!r}")
         for name in ("points", "superpoints", "train_pairs", "test_pairs", "iterations",
                      "batch_size", "steps", "warm_steps", "ransac_iterations", "knn",
                      "cpd_max_points", "cpd_iterations"):  # fmt: skip
@@ -293,8 +303,12 @@ def lepard_batch(pair: Any, cfg: Registration3DConfig) -> dict:
 def make_train_pairs(task: str, cfg: Registration3DConfig) -> List[Any]:
     """The training pairs (train meshes only), the same for every row and seed."""
     train_ids, _ = _meshes(cfg.data_seed)
-    maker = data3d.make_rigid_pairs if task == "rigid3d" else data3d.make_nonrigid_pairs
-    return maker(
+    if task == "rigid3d":
+        return data3d.make_rigid_pairs(
+            train_ids, cfg.train_pairs, tuple(cfg.train_overlap), cfg.points,
+            max_rotation_deg=cfg.train_rotation_deg, seed=cfg.data_seed,
+        )  # fmt: skip
+    return data3d.make_nonrigid_pairs(
         train_ids, cfg.train_pairs, tuple(cfg.train_overlap), cfg.points, seed=cfg.data_seed
     )
 
@@ -302,7 +316,12 @@ def make_train_pairs(task: str, cfg: Registration3DConfig) -> List[Any]:
 def make_test_sets(task: str, cfg: Registration3DConfig) -> Dict[str, List[Any]]:
     """Test set name -> pairs of the held-out meshes (seeds distinct from the training pairs)."""
     _, test_ids = _meshes(cfg.data_seed)
-    maker = data3d.make_rigid_pairs if task == "rigid3d" else data3d.make_nonrigid_pairs
+    if task == "rigid3d":
+
+        def maker(*args, **kwargs):
+            return data3d.make_rigid_pairs(*args, max_rotation_deg=cfg.test_rotation_deg, **kwargs)
+    else:
+        maker = data3d.make_nonrigid_pairs
     return {
         name: maker(test_ids, cfg.test_pairs, preset, cfg.points, seed=cfg.data_seed + 1000 + k)
         for k, (name, preset) in enumerate(TASKS[task])
