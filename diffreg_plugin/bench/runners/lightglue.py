@@ -32,7 +32,6 @@ import dataclasses
 import hashlib
 import json
 import statistics
-import sys
 import time
 from pathlib import Path
 from typing import Any, ClassVar, Dict, List, Mapping, Optional, Sequence, Tuple
@@ -416,7 +415,7 @@ def evaluate(
     return {"per_pair": per_pair, "times": times, "stereo": stereo_rows}
 
 
-def summarize(evaluation: Dict[str, Any], cfg: LightGlueBenchConfig) -> Dict[str, Any]:
+def summarize(evaluation: Dict[str, Any]) -> Dict[str, Any]:
     """Per row: the means, AUCs, ms per pair; intervals of each head row minus LightGlue."""
     rows: Dict[str, Any] = {}
     errors = {r: np.array([[p["corner_error"] for p in evaluation["per_pair"][r]]]) for r in ROWS}
@@ -505,7 +504,7 @@ def run(
             "data": {"train_pairs": len(items), "test_pairs": cfg.test_pairs,
                      "train_photos": list(images2d.photo_names("train")),
                      "test_photos": list(images2d.photo_names("test"))},
-            **summarize(evaluation, cfg),
+            **summarize(evaluation),
             "per_pair": evaluation["per_pair"],
             "training": {k: v for k, v in training.items() if k != "losses"}
             | {"final_loss": float(np.mean(training["losses"][-20:]))},
@@ -534,7 +533,3 @@ def main(args: Any) -> int:
         train_pairs=getattr(args, "train_pairs", None),
         seed=(args.seeds or [None])[0])  # fmt: skip
     return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit("run it as: diffreg bench lightglue [--quick]")
