@@ -9,12 +9,14 @@ inverse-distance flow (non-rigid).
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 import torch
 
+from diffreg_plugin._checks import check_int
 from diffreg_plugin._io import atomic_path, check_output_path, write_text
 from diffreg_plugin.apps import WEIGHTS_DIR
 from diffreg_plugin.bench.data import pairs3d as data3d
@@ -32,6 +34,7 @@ __all__ = [
     "MIN_POINTS",
     "load_pipeline",
     "main_register",
+    "pose_overlap",
     "register_clouds",
     "shipped_weights",
     "write_registration",
@@ -111,7 +114,9 @@ def register_clouds(
     checkpoint_path: Optional[Path] = None,
     steps: Optional[int] = None,
     warm: bool = False,
+    samples: int = 1,
     refine: bool = True,
+    fallback: Optional[str] = None,
     seed: int = 0,
 ) -> Dict[str, Any]:
     """Register two clouds with the shipped (or a given) host + Diff-Reg head.
@@ -129,7 +134,12 @@ def register_clouds(
         checkpoint_path: a checkpoint with "host" and "head"; None = the shipped weights.
         steps: sampling steps (default: the config's ``steps``; with ``warm`` its warm steps).
         warm: warm-start from the host's own matrix (``warm_start_t``) instead of pure noise.
+        samples: K independent sampling chains, the best one by the head's consistency score
+            (``sample(..., num_samples=K)``: the benchmark's "best of K" rows); 1 = one chain.
         refine: rigid: refine the RANSAC pose with point-to-point ICP (:func:`icp_refine`).
+        fallback: rigid: ``"fpfh"`` also runs FPFH + RANSAC (+ ICP with ``refine``; needs
+            open3d) and keeps whichever pose has the larger :func:`pose_overlap`; None = the
+            learned pose only.
         seed: seed of the subsampling, the sampling noise and RANSAC.
 
     Returns:
@@ -139,12 +149,19 @@ def register_clouds(
         non-rigid ``flow`` (P, 3) (``src + flow`` is each point's place in the target).
         ``valid`` is False (transform identity, flow 0) when fewer than 3 correspondences
         (rigid: fewer than 3 RANSAC inliers; non-rigid: none) are found, e.g. for clouds that
-        do not overlap.
+        do not overlap. Rigid results also hold ``method`` (``"learned"`` or ``"fpfh"``: whose
+        pose was kept) and ``overlap`` ({method: :func:`pose_overlap` of its pose}). Every
+        result holds ``seconds``, the wall time of the call.
 
     Raises:
         ValueError: naming the cloud: NaN or Inf, fewer than :data:`MIN_POINTS` distinct
             points, all points identical; or an unusable checkpoint.
     """
+    start = time.perf_counter()
+    if fallback not in (None, "fpfh"):
+        raise ValueError(f"fallback: expected None or 'fpfh', got {fallback!r}")
+    if fallback is not None and nonrigid:
+        raise ValueError("fallback: 'fpfh' is a rigid estimator; not available with nonrigid")
     src = _prepare_cloud("src", src)
     tgt = _prepare_cloud("tgt", tgt)
     task = "nonrigid3d" if nonrigid else "rigid3d"
@@ -175,7 +192,9 @@ def register_clouds(
         num_superpoints=cfg.superpoints,
     )  # fmt: skip
     k = steps if steps is not None else (cfg.warm_steps if warm else cfg.steps)
-    kwargs = {"init": "prior", "start_t": cfg.warm_start_t} if warm else {}
+    kwargs: Dict[str, Any] = {"init": "prior", "start_t": cfg.warm_start_t} if warm else {}
+    if check_int("samples", samples, 1) > 1:
+        kwargs["num_samples"] = samples
     wrap(host, "lepard", head, eval_mode="replace", num_steps=int(k), sample_kwargs=kwargs,
          seed=seed, threshold=cfg.threshold)  # fmt: skip
     try:
@@ -201,17 +220,33 @@ def register_clouds(
                 torch.from_numpy(sub_s), torch.from_numpy(sub_t), R, t,
                 max_distance=2 * cfg.voxel_size / 3,
             )  # fmt: skip
-        R_np = R.numpy() if valid else np.eye(3)
-        t_np = (t.numpy() * scale + c_tgt - R_np @ c_src) if valid else np.zeros(3)
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R_np, t_np
-        result.update(transform=T, inlier=inlier.numpy(), valid=valid)
-        result["message"] = (
+        R_np = R.double().numpy() if valid else np.eye(3)
+        t_np = t.double().numpy() if valid else np.zeros(3)
+        tau = cfg.fpfh_voxel  # ICP's correspondence distance: an inlier of either pose
+        overlap = {"learned": pose_overlap(sub_s, sub_t, R_np, t_np, tau) if valid else 0.0}
+        message = (
             f"{len(index)} correspondences, {int(inlier.sum())} RANSAC inliers"
             if valid
             else f"no transform: {len(index)} correspondences and {int(inlier.sum())} "
             "consistent ones (need 3); the clouds may not overlap"
         )
+        method = "learned"
+        if fallback == "fpfh":
+            from diffreg_plugin.bench.baselines.classical3d import fpfh_ransac
+
+            R_f, t_f, _ = fpfh_ransac(s_n, t_n, cfg.fpfh_voxel, icp=refine, seed=seed)
+            overlap["fpfh"] = pose_overlap(sub_s, sub_t, R_f, t_f, tau)
+            if overlap["fpfh"] > overlap["learned"]:
+                method, R_np, t_np, valid = "fpfh", R_f, t_f, True
+            message += (
+                f"; pose overlap learned {overlap['learned']:.2f}, fpfh {overlap['fpfh']:.2f}: "
+                f"kept {method}"
+            )
+        T = np.eye(4)
+        T[:3, :3] = R_np
+        T[:3, 3] = (t_np * scale + c_tgt - R_np @ c_src) if valid else np.zeros(3)
+        result.update(transform=T, inlier=inlier.numpy(), valid=valid, method=method,
+                      overlap=overlap, message=message)  # fmt: skip
     else:
         valid = len(index) > 0
         # in the normalised frame (distances of order 1), then back to the clouds' unit
@@ -231,14 +266,30 @@ def register_clouds(
             )
         else:
             result["message"] = "no correspondences: flow set to 0; the clouds may not overlap"
+    result["seconds"] = time.perf_counter() - start
     return result
+
+
+def pose_overlap(
+    src: np.ndarray, tgt: np.ndarray, R: np.ndarray, t: np.ndarray, tau: float
+) -> float:
+    """Share of ``src`` points that land within ``tau`` of a ``tgt`` point under ``(R, t)``.
+
+    The inlier check that picks between two poses: it needs no correspondences, so it scores a
+    learned and a classical pose alike. src: (P, 3), tgt: (Q, 3), R: (3, 3), t: (3,), with
+    ``tgt ~= src @ R.T + t``; tau in the clouds' unit.
+    """
+    moved = torch.from_numpy(np.asarray(src, dtype=np.float64) @ np.asarray(R).T + t)
+    nearest = torch.cdist(moved, torch.from_numpy(np.asarray(tgt, dtype=np.float64))).amin(1)
+    return float((nearest <= tau).double().mean()) if len(nearest) else 0.0
 
 
 def write_registration(result: Dict[str, Any], path: Path) -> Path:
     """Write a :func:`register_clouds` result as ``.npz`` or ``.txt``.
 
     ``.npz``: arrays ``valid`` (bool), ``src_corr`` (K, 3), ``tgt_corr`` (K, 3), ``score``
-    (K,), and ``transform`` (4, 4) + ``inlier`` (K,) (rigid) or ``flow`` (P, 3) (non-rigid).
+    (K,), ``seconds``, and ``transform`` (4, 4) + ``inlier`` (K,) + ``method`` +
+    ``overlap_learned`` (+ ``overlap_fpfh``) (rigid) or ``flow`` (P, 3) (non-rigid).
 
     ``.txt``: ``#`` comment lines (the message; for rigid the 4 x 4 transform rows, prefixed
     ``# T``), then one line per row of data: rigid ``sx sy sz tx ty tz score inlier`` per
@@ -248,7 +299,10 @@ def write_registration(result: Dict[str, Any], path: Path) -> Path:
     if path.suffix.lower() not in (".npz", ".txt"):
         raise ValueError(f"out: expected a .npz or .txt file, got {path}")
     if path.suffix.lower() == ".npz":
-        arrays = {k: np.asarray(v) for k, v in result.items() if k not in ("message", "note")}
+        arrays = {
+            k: np.asarray(v) for k, v in result.items() if k not in ("message", "note", "overlap")
+        }
+        arrays.update({f"overlap_{k}": np.asarray(v) for k, v in result.get("overlap", {}).items()})
         with atomic_path(path) as tmp:
             np.savez(tmp, **arrays)
         return path
@@ -278,7 +332,9 @@ def main_register(args: Any) -> int:
         try:
             result = register_clouds(
                 src, tgt, nonrigid=args.nonrigid, checkpoint_path=args.checkpoint,
-                steps=args.steps, warm=args.warm, refine=not args.no_icp, seed=args.seed,
+                steps=args.steps, warm=args.warm, samples=getattr(args, "samples", 1),
+                refine=not args.no_icp,
+                fallback=getattr(args, "fallback", None), seed=args.seed,
             )  # fmt: skip
         finally:
             torch.set_num_threads(previous)

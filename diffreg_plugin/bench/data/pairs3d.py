@@ -56,6 +56,7 @@ __all__ = [
     "Mesh",
     "NEAR_SYMMETRIC",
     "NonRigidPair",
+    "REAL_SCANS",
     "RigidPair",
     "available_meshes",
     "gt_correspondences",
@@ -71,10 +72,12 @@ __all__ = [
     "sample_surface",
 ]
 
-#: Named overlap ranges (fractions): the benchmarks these pairs imitate.
+#: Named overlap ranges (fractions): the benchmarks these pairs imitate ("partial": the
+#: 30-80 % overlap of two partial scans of one object, as a user's own scans have).
 OVERLAP_PRESETS: Dict[str, Tuple[float, float]] = {
     "3dmatch": (0.3, 1.0),
     "3dlomatch": (0.1, 0.3),
+    "partial": (0.3, 0.8),
     "4dmatch": (0.45, 1.0),
     "4dlomatch": (0.15, 0.45),
 }
@@ -121,6 +124,12 @@ _CLOUD_SUFFIXES = (".xyz", ".txt", ".pts", ".csv", ".npy")
 #: Shapes close to rotationally symmetric about an axis (their rigid pose is ambiguous); a
 #: rigid benchmark may leave them out.
 NEAR_SYMMETRIC = frozenset({"pyvista/nut"})
+
+#: The shapes that are real 3D scans (not CAD or game models): the Stanford bunny (a
+#: decimated copy of the Stanford 3D Scanning Repository's range-scan reconstruction) in
+#: pybullet_data. The other packages' files are modelled shapes. A benchmark that reports on
+#: real scans can hold these out of training (``Registration3DConfig.hold_out_scans``).
+REAL_SCANS = frozenset({"pybullet/bunny"})
 
 
 def _spatial():

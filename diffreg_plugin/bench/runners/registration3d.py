@@ -68,6 +68,7 @@ and ``.png``.
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 import time
 from pathlib import Path
@@ -99,6 +100,7 @@ from diffreg_plugin.wrap import unwrap, wrap
 __all__ = [
     "ORDERING",
     "ROWS",
+    "SET_NAMES",
     "TASKS",
     "Registration3DConfig",
     "build_head",
@@ -111,15 +113,23 @@ __all__ = [
     "make_train_pairs",
     "read_matches",
     "run",
+    "set_specs",
     "thresholds",
     "train",
 ]
 
-#: task -> ((test set name, data3d overlap preset), ...)
+#: task -> ((test set name, data3d overlap preset), ...): the default test sets.
 TASKS: Dict[str, Tuple[Tuple[str, str], ...]] = {
     "rigid3d": (("3DMatch-like", "3dmatch"), ("3DLoMatch-like", "3dlomatch")),
     "nonrigid3d": (("4DMatch-like", "4dmatch"), ("4DLoMatch-like", "4dlomatch")),
 }
+
+#: Test set name of each overlap preset a ``test_sets`` entry may name, per task.
+SET_NAMES: Dict[str, Dict[str, str]] = {
+    "rigid3d": {"3dmatch": "3DMatch-like", "3dlomatch": "3DLoMatch-like",
+                "partial": "Partial-like"},
+    "nonrigid3d": {"4dmatch": "4DMatch-like", "4dlomatch": "4DLoMatch-like"},
+}  # fmt: skip
 
 #: Decimals per metric in the printed tables (3 for the others).
 DIGITS = {"ms_per_pair": 0, "matches": 1, "RRE": 1}
@@ -146,6 +156,13 @@ class Registration3DConfig(Config):
     train_overlap: overlap range of the training pairs (covers both test presets).
     train_rotation_deg, test_rotation_deg: rigid task: the largest rotation between the views
     of a training / test pair (180 = the whole of SO(3)).
+    test_sets: the test sets; empty = the task's default (:data:`TASKS`) at
+    ``test_rotation_deg``. Each entry is an overlap preset of :data:`SET_NAMES` (rigid3d:
+    ``3dmatch`` 30-100 %, ``3dlomatch`` 10-30 %, ``partial`` 30-80 %), optionally with its own
+    largest rotation (rigid only): ``"partial@180"`` is named "Partial-like SO(3)",
+    ``"3dmatch@60"`` "3DMatch-like <=60deg". Every set has ``test_pairs`` pairs.
+    hold_out_scans: keep the real scans (:data:`~diffreg_plugin.bench.data.pairs3d.REAL_SCANS`)
+    out of training, so that a real-scan evaluation sees shapes the models never saw.
     iterations, batch_size, lr, warmup: Adam with linear warm-up and cosine decay, gradient
     clipping at 1; the same for host alone and joint training.
     d_model, n_heads, host_layers, knn, voxel_size: the host (and the head's width).
@@ -170,6 +187,8 @@ class Registration3DConfig(Config):
     train_overlap: Tuple[float, float] = (0.1, 1.0)
     train_rotation_deg: float = 60.0
     test_rotation_deg: float = 60.0
+    test_sets: Tuple[str, ...] = ()
+    hold_out_scans: bool = False
     iterations: int = 600
     batch_size: int = 8
     lr: float = 2e-3
@@ -227,6 +246,55 @@ class Registration3DConfig(Config):
                 raise ValueError(f"{name}: expected a number > 0, got {getattr(self, name)!r}")
         if not 0.0 <= self.threshold < 1.0:
             raise ValueError(f"threshold: expected a number in [0, 1), got {self.threshold!r}")
+        if not isinstance(self.test_sets, tuple):
+            raise ValueError(f"test_sets: expected a tuple of str, got {self.test_sets!r}")
+        for entry in self.test_sets:
+            if not isinstance(entry, str):
+                raise ValueError(f"test_sets: expected str entries, got {entry!r}")
+            _parse_set(entry, self.test_rotation_deg)
+
+
+def _parse_set(entry: str, default_rotation: float) -> Tuple[str, float, bool]:
+    """``"preset[@deg]"`` -> (preset, largest rotation, whether the rotation was given)."""
+    preset, at, degrees = entry.partition("@")
+    known = sorted({p for names in SET_NAMES.values() for p in names})
+    if preset not in known:
+        raise ValueError(f"test_sets: unknown preset {preset!r} in {entry!r}; known: {known}")
+    if not at:
+        return preset, float(default_rotation), False
+    try:
+        rotation = float(degrees)
+    except ValueError:
+        rotation = math.nan
+    if not 0.0 <= rotation <= 180.0:
+        raise ValueError(
+            f"test_sets: expected 'preset@degrees' with degrees in [0, 180], got {entry!r}"
+        )
+    if preset not in SET_NAMES["rigid3d"]:
+        raise ValueError(f"test_sets: {entry!r}: a rotation applies to rigid presets only")
+    return preset, rotation, True
+
+
+def set_specs(task: str, cfg: Registration3DConfig) -> List[Tuple[str, str, float]]:
+    """(set name, overlap preset, largest rotation) of each test set of ``task``, in order."""
+    if not cfg.test_sets:
+        return [(name, preset, cfg.test_rotation_deg) for name, preset in TASKS[task]]
+    specs = []
+    for entry in cfg.test_sets:
+        preset, rotation, given = _parse_set(entry, cfg.test_rotation_deg)
+        if preset not in SET_NAMES[task]:
+            raise ValueError(
+                f"test_sets: preset {preset!r} is not a {task} set; known: "
+                f"{sorted(SET_NAMES[task])}"
+            )
+        name = SET_NAMES[task][preset]
+        if given:
+            name += " SO(3)" if rotation >= 180.0 else f" <={rotation:g}deg"
+        specs.append((name, preset, rotation))
+    names = [name for name, _, _ in specs]
+    if len(set(names)) != len(names):
+        raise ValueError(f"test_sets: two entries give the same set: {list(cfg.test_sets)}")
+    return specs
 
 
 #: Quick mode (CI): tiny sizes; runs in seconds per task.
@@ -279,11 +347,12 @@ def row_labels(task: str, cfg: Registration3DConfig) -> Dict[str, str]:
 
 
 # ----- data -------------------------------------------------------------------------------------
-def _meshes(split_seed: int) -> Tuple[List[str], List[str]]:
+def _meshes(split_seed: int, hold_out_scans: bool = False) -> Tuple[List[str], List[str]]:
     train_ids, test_ids = data3d.mesh_split(split_seed)
     # a near-symmetric shape has no unique pose (data3d.NEAR_SYMMETRIC)
     keep = [m for m in test_ids if m not in data3d.NEAR_SYMMETRIC]
-    return [m for m in train_ids if m not in data3d.NEAR_SYMMETRIC], keep
+    drop = data3d.NEAR_SYMMETRIC | (data3d.REAL_SCANS if hold_out_scans else frozenset())
+    return [m for m in train_ids if m not in drop], keep
 
 
 def lepard_batch(pair: Any, cfg: Registration3DConfig) -> dict:
@@ -302,7 +371,7 @@ def lepard_batch(pair: Any, cfg: Registration3DConfig) -> dict:
 
 def make_train_pairs(task: str, cfg: Registration3DConfig) -> List[Any]:
     """The training pairs (train meshes only), the same for every row and seed."""
-    train_ids, _ = _meshes(cfg.data_seed)
+    train_ids, _ = _meshes(cfg.data_seed, cfg.hold_out_scans)
     if task == "rigid3d":
         return data3d.make_rigid_pairs(
             train_ids, cfg.train_pairs, tuple(cfg.train_overlap), cfg.points,
@@ -316,16 +385,18 @@ def make_train_pairs(task: str, cfg: Registration3DConfig) -> List[Any]:
 def make_test_sets(task: str, cfg: Registration3DConfig) -> Dict[str, List[Any]]:
     """Test set name -> pairs of the held-out meshes (seeds distinct from the training pairs)."""
     _, test_ids = _meshes(cfg.data_seed)
-    if task == "rigid3d":
-
-        def maker(*args, **kwargs):
-            return data3d.make_rigid_pairs(*args, max_rotation_deg=cfg.test_rotation_deg, **kwargs)
-    else:
-        maker = data3d.make_nonrigid_pairs
-    return {
-        name: maker(test_ids, cfg.test_pairs, preset, cfg.points, seed=cfg.data_seed + 1000 + k)
-        for k, (name, preset) in enumerate(TASKS[task])
-    }
+    sets = {}
+    for k, (name, preset, rotation) in enumerate(set_specs(task, cfg)):
+        seed = cfg.data_seed + 1000 + k
+        if task == "rigid3d":
+            sets[name] = data3d.make_rigid_pairs(
+                test_ids, cfg.test_pairs, preset, cfg.points, max_rotation_deg=rotation, seed=seed
+            )
+        else:
+            sets[name] = data3d.make_nonrigid_pairs(
+                test_ids, cfg.test_pairs, preset, cfg.points, seed=seed
+            )
+    return sets
 
 
 def collate(items: Sequence[dict]) -> dict:
@@ -728,8 +799,9 @@ def make_config(quick: bool = False, **overrides: Any) -> Registration3DConfig:
     base = Registration3DConfig()
     if quick:
         base = base.replace(**QUICK)
-    if "train_overlap" in overrides:
-        overrides["train_overlap"] = tuple(overrides["train_overlap"])
+    for key in ("train_overlap", "test_sets"):  # lists (JSON, argparse) -> the tuple fields
+        if isinstance(overrides.get(key), list):
+            overrides[key] = tuple(overrides[key])
     return base.replace(**overrides) if overrides else base
 
 
@@ -808,6 +880,7 @@ def _run(
     train_pairs = make_train_pairs(task, cfg)
     train_batches = [lepard_batch(p, cfg) for p in train_pairs]
     test_sets = make_test_sets(task, cfg)
+    specs = {name: (preset, rotation) for name, preset, rotation in set_specs(task, cfg)}
     test_batches = {name: [lepard_batch(p, cfg) for p in ps] for name, ps in test_sets.items()}
     n_test = sum(len(ps) for ps in test_sets.values())
 
@@ -848,6 +921,8 @@ def _run(
         sets[name] = {
             "pairs": len(test_sets[name]),
             "overlap_mean": float(np.mean([p.overlap for p in test_sets[name]])),
+            "preset": specs[name][0],
+            "max_rotation_deg": specs[name][1] if task == "rigid3d" else None,
             "rows": {
                 row: {
                     "label": labels[row],
@@ -866,7 +941,7 @@ def _run(
         "thresholds": thresholds(task),
         "labels": labels,
         "data": {
-            "train_meshes": _meshes(cfg.data_seed)[0],
+            "train_meshes": _meshes(cfg.data_seed, cfg.hold_out_scans)[0],
             "test_meshes": _meshes(cfg.data_seed)[1],
             "train_pairs": len(train_pairs),
             "train_overlap_mean": float(np.mean([p.overlap for p in train_pairs])),
@@ -991,10 +1066,14 @@ def write_outputs(
 
 def main(args: Any) -> int:
     """``diffreg bench rigid3d|nonrigid3d`` (options parsed by the CLI)."""
+    options = {"iterations": "iterations", "test_pairs": "test_pairs", "test_sets": "test_sets",
+               "train_rotation": "train_rotation_deg", "host_frame": "host_frame"}  # fmt: skip
     overrides = {
-        key: value for key in ("iterations", "test_pairs")
+        field: value for key, field in options.items()
         if (value := getattr(args, key, None)) is not None
     }  # fmt: skip
+    if getattr(args, "hold_out_scans", False):
+        overrides["hold_out_scans"] = True
     run(args.task, quick=args.quick, seeds=args.seeds, out=args.out,
         progress=not getattr(args, "no_progress", False),
         save_models=getattr(args, "save_models", None), **overrides)  # fmt: skip
