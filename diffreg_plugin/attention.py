@@ -109,11 +109,20 @@ class InterleavedTransformer(nn.Module):
     """Alternating self and cross attention layers over two token sets (shared across sides).
 
     A self layer updates each side from itself; a cross layer updates both sides from each other
-    simultaneously (the update is symmetric in the two sides).
+    simultaneously (the update is symmetric in the two sides). ``cross_positions=False`` applies
+    the rotary codes in the self layers only (for codes computed in two unrelated frames).
     """
 
-    def __init__(self, d_model: int, n_heads: int, n_layers: int, dropout: float = 0.0) -> None:
+    def __init__(
+        self,
+        d_model: int,
+        n_heads: int,
+        n_layers: int,
+        dropout: float = 0.0,
+        cross_positions: bool = True,
+    ) -> None:
         super().__init__()
+        self.cross_positions = cross_positions
         self.kinds = tuple("self" if i % 2 == 0 else "cross" for i in range(n_layers))
         self.layers = nn.ModuleList(AttentionLayer(d_model, n_heads, dropout) for _ in self.kinds)
 
@@ -130,8 +139,10 @@ class InterleavedTransformer(nn.Module):
         for kind, layer in zip(self.kinds, self.layers):
             if kind == "self":
                 tok0, tok1 = layer(tok0, tok0, mask0, pe0, pe0), layer(tok1, tok1, mask1, pe1, pe1)
-            else:
+            elif self.cross_positions:
                 tok0, tok1 = layer(tok0, tok1, mask1, pe0, pe1), layer(tok1, tok0, mask0, pe1, pe0)
+            else:
+                tok0, tok1 = layer(tok0, tok1, mask1), layer(tok1, tok0, mask0)
         return tok0, tok1
 
 

@@ -251,10 +251,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     task.add_argument(
         "--host-frame",
-        choices=("raw", "pca"),
+        choices=("raw", "pca", "local"),
         default=None,
         help="rigid3d/nonrigid3d: the host's position frame: raw coordinates (default, as "
-        "Lepard) or each cloud's principal-axis frame (invariant to rotations)",
+        "Lepard), each cloud's principal-axis frame (pca), or that frame in self-attention "
+        "only (local); pca and local are invariant to rotations",
     )
     task.add_argument(
         "--hold-out-scans",

@@ -41,7 +41,7 @@ def test_canonical_frame_is_rotation_invariant():
     assert torch.allclose(axes_det, torch.ones(1, dtype=torch.float64))  # a rotation, no flip
 
 
-@pytest.mark.parametrize("frame, invariant", [("pca", True), ("raw", False)])
+@pytest.mark.parametrize("frame, invariant", [("pca", True), ("local", True), ("raw", False)])
 def test_host_output_under_rotations_of_either_cloud(frame, invariant):
     torch.manual_seed(0)
     host = LepardHost(LepardHostConfig(d_model=48, n_heads=4, n_layers=2, position_frame=frame))
@@ -60,3 +60,20 @@ def test_host_output_under_rotations_of_either_cloud(frame, invariant):
 def test_position_frame_is_validated():
     with pytest.raises(ValueError, match="position_frame"):
         LepardHostConfig(position_frame="obb")
+
+
+def test_local_frame_leaves_the_cross_layers_without_codes():
+    from diffreg_plugin.attention import InterleavedTransformer
+
+    torch.manual_seed(0)
+    net = InterleavedTransformer(12, 2, 2, cross_positions=False)
+    tok0, tok1 = torch.randn(1, 5, 12), torch.randn(1, 7, 12)
+    pe0, pe1 = torch.randn(1, 5, 12, 2), torch.randn(1, 7, 12, 2)
+    # with the self layer removed, the codes cannot change the output
+    net.kinds, net.layers = net.kinds[1:], net.layers[1:]
+    a = net(tok0, tok1, None, None, pe0, pe1)
+    b = net(tok0, tok1, None, None, torch.randn_like(pe0), torch.randn_like(pe1))
+    assert all(torch.equal(x, y) for x, y in zip(a, b))
+    net.cross_positions = True
+    c = net(tok0, tok1, None, None, pe0, pe1)
+    assert not torch.allclose(a[0], c[0])

@@ -143,3 +143,18 @@ def test_scans_bench_registers_every_row_and_compares_with_fpfh(tmp_path, capsys
         scans.run(0)
     assert cli.main(["bench", "scans", "--seeds", "0", "1"]) == 2
     assert "one seed" in capsys.readouterr().err
+
+
+def test_versus_baseline_gives_each_learned_row_minus_the_baseline():
+    limit = r3d.thresholds("rigid3d")["rr"]
+    hit, miss = {"rmse": limit / 2}, {"rmse": limit * 2}
+    rows = {
+        "baseline": {"per_pair": [[hit] * 10]},  # one run
+        "steps1": {"per_pair": [[miss] * 10, [miss] * 10]},  # two seeds
+        "stepsk": {"per_pair": [[hit] * 10, [hit] * 5 + [miss] * 5]},
+    }
+    result = {"task": "rigid3d", "sets": {"A": {"rows": rows, "pairs": 10}}}
+    out = r3d.versus_baseline(result)["A"]
+    assert set(out) == {"steps1", "stepsk"}
+    assert out["steps1"] == {"delta": -1.0, "lo": -1.0, "hi": -1.0}
+    assert out["stepsk"]["delta"] == pytest.approx(-0.25) and out["stepsk"]["hi"] <= 0.0

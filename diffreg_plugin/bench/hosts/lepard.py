@@ -71,7 +71,7 @@ __all__ = [
 ]
 
 INPUT_FEATURES = ("ppf", "xyz")
-POSITION_FRAMES = ("raw", "pca")
+POSITION_FRAMES = ("raw", "pca", "local")
 
 
 # ----- data ---------------------------------------------------------------------------------------
@@ -295,7 +295,11 @@ class LepardHostConfig(Config):
     position_frame: where the transformer's rotary codes are computed: "raw" (the data's own
         axes, as Lepard; codes change when a cloud rotates) or "pca" (each cloud in its own
         principal-axis frame, :func:`canonical_frame`: with the rotation-invariant "ppf"
-        inputs the whole host is then invariant to a rotation of either cloud).
+        inputs the whole host is then invariant to a rotation of either cloud) or "local"
+        (the "pca" codes in the self-attention layers only; the cross-attention layers compare
+        features alone: two partial views have different principal axes, so codes that
+        compare a position in one view's frame with a position in the other's pair up
+        mirrored or misaligned points; also invariant).
     confidence_threshold: threshold of ``Matching.get_match`` (Lepard: 0.2).
     temperature: initial dual-softmax temperature; learn_temperature: make it a parameter.
     """
@@ -445,7 +449,9 @@ class CoarseTransformer(nn.Module):
         self.d_model = d_model
         self.voxel_size = check_positive("voxel_size", voxel_size)
         self.frame = frame
-        self.layers = InterleavedTransformer(d_model, n_heads, n_layers)
+        self.layers = InterleavedTransformer(
+            d_model, n_heads, n_layers, cross_positions=frame != "local"
+        )
 
     def forward(
         self,
@@ -478,7 +484,7 @@ class CoarseTransformer(nn.Module):
         if T is not None:
             R, t = T
             src_pos = s_pcd @ R.transpose(1, 2) + t.transpose(1, 2)
-        elif self.frame == "pca":  # each cloud in its own principal-axis frame
+        elif self.frame in ("pca", "local"):  # each cloud in its own principal-axis frame
             src_pos, t_pcd = canonical_frame(s_pcd, src_mask), canonical_frame(t_pcd, tgt_mask)
         origin1 = _masked_centroid(t_pcd, tgt_mask)
         origin0 = origin1 if T is not None else _masked_centroid(src_pos, src_mask)

@@ -83,7 +83,12 @@ from diffreg_plugin._checks import check_int
 from diffreg_plugin._io import write_json
 from diffreg_plugin.api import MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.bench.data import pairs3d as data3d
-from diffreg_plugin.bench.hosts.lepard import LepardHost, LepardHostLoss, make_lepard_batch
+from diffreg_plugin.bench.hosts.lepard import (
+    POSITION_FRAMES,
+    LepardHost,
+    LepardHostLoss,
+    make_lepard_batch,
+)
 from diffreg_plugin.bench.reporting import (
     Progress,
     format_cell,
@@ -116,6 +121,7 @@ __all__ = [
     "set_specs",
     "thresholds",
     "train",
+    "versus_baseline",
 ]
 
 #: task -> ((test set name, data3d overlap preset), ...): the default test sets.
@@ -166,8 +172,8 @@ class Registration3DConfig(Config):
     iterations, batch_size, lr, warmup: Adam with linear warm-up and cosine decay, gradient
     clipping at 1; the same for host alone and joint training.
     d_model, n_heads, host_layers, knn, voxel_size: the host (and the head's width).
-    host_frame: the host's ``position_frame`` ("raw" as Lepard, or "pca": invariant to a
-    rotation of either cloud).
+    host_frame: the host's ``position_frame`` ("raw" as Lepard; "pca" or "local": invariant
+    to a rotation of either cloud, see :class:`LepardHostConfig`).
     head_layers: attention layers of the head. match_radius: coarse ground-truth radius.
     head_self_condition, head_matchability: the head's ``self_condition`` and
     ``matchability_weight``; None = the head's default.
@@ -221,8 +227,10 @@ class Registration3DConfig(Config):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.host_frame not in ("raw", "pca"):
-            raise ValueError(f"host_frame: expected 'raw' or 'pca', got {self.host_frame!r}")
+        if self.host_frame not in POSITION_FRAMES:
+            raise ValueError(
+                f"host_frame: expected one of {POSITION_FRAMES}, got {self.host_frame!r}"
+            )
         for name in ("points", "superpoints", "train_pairs", "test_pairs", "iterations",
                      "batch_size", "steps", "warm_steps", "ransac_iterations", "knn",
                      "cpd_max_points", "cpd_iterations"):  # fmt: skip
@@ -950,6 +958,7 @@ def _run(
         "training": training,
     }
     result["ordering"] = ordering(result)
+    result["versus_baseline"] = versus_baseline(result)
     result["wall_clock_s"] = time.perf_counter() - wall
     return result
 
@@ -991,6 +1000,30 @@ def ordering(result: Dict[str, Any], resamples: int = 1000) -> Dict[str, Any]:
     return checks
 
 
+def versus_baseline(result: Dict[str, Any], resamples: int = 1000) -> Dict[str, Any]:
+    """Every learned row minus the classical baseline on the main metric, per set, with a CI.
+
+    The paired bootstrap of :func:`ordering`; the baseline ran once (the first seed), so its
+    per-pair values stand for every seed.
+    """
+    task = result["task"]
+    out: Dict[str, Any] = {}
+    for name, block in result["sets"].items():
+        rows = block["rows"]
+        if not rows.get("baseline", {}).get("per_pair"):
+            continue
+        base = np.array([per_pair_main(task, p) for p in rows["baseline"]["per_pair"]])
+        out[name] = {}
+        for row in ROWS:
+            if row == "baseline" or not rows.get(row, {}).get("per_pair"):
+                continue
+            values = np.array([per_pair_main(task, p) for p in rows[row]["per_pair"]])
+            tiled = np.repeat(base[:1], len(values), axis=0)
+            ci = paired_bootstrap(values, tiled, lambda v: v.mean(1), resamples, seed=0)
+            out[name][row] = {k: ci[k] for k in ("delta", "lo", "hi")}
+    return out
+
+
 def format_table(
     result: Dict[str, Any], rows: Sequence[str] = ROWS, title: Optional[str] = None
 ) -> str:
@@ -1029,6 +1062,13 @@ def format_table(
                     f"  {s['from']} -> {s['to']}: {s['delta']:+.3f} "
                     f"[{s['lo']:+.3f}, {s['hi']:+.3f}] ({mark})"
                 )
+        versus = result.get("versus_baseline", {}).get(name)
+        if versus and order:
+            lines.append(f"minus the baseline on {order['metric']} (paired bootstrap 95 % CI):")
+            lines += [
+                f"  {row}: {ci['delta']:+.3f} [{ci['lo']:+.3f}, {ci['hi']:+.3f}]"
+                for row, ci in versus.items()
+            ]
     if result.get("training"):
         lines.append("")
         lines.append("training wall clock (s), host alone vs joint: " + ", ".join(
