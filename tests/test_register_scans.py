@@ -158,3 +158,21 @@ def test_versus_baseline_gives_each_learned_row_minus_the_baseline():
     assert set(out) == {"steps1", "stepsk"}
     assert out["steps1"] == {"delta": -1.0, "lo": -1.0, "hi": -1.0}
     assert out["stepsk"]["delta"] == pytest.approx(-0.25) and out["stepsk"]["hi"] <= 0.0
+
+
+@needs_rigid_weights
+def test_register_reads_a_checkpoint_once_per_file_version(tmp_path):
+    import shutil
+
+    pair = data3d.make_rigid_pairs(["procedural/13"], 1, "3dmatch", 512, 30.0, seed=2)[0]
+    path = tmp_path / "w.pt"
+    shutil.copy(register_app.shipped_weights("rigid3d"), path)
+    first = register_app.register_clouds(pair.src, pair.tgt, checkpoint_path=path)
+    key = next(k for k in register_app._LOADED if k[1] == str(path.resolve()))
+    loaded = register_app._LOADED[key]
+    again = register_app.register_clouds(pair.src, pair.tgt, checkpoint_path=path)
+    np.testing.assert_array_equal(first["transform"], again["transform"])
+    assert register_app._LOADED[key] is loaded
+    path.unlink()  # a missing file is an error again, not a stale cache hit
+    with pytest.raises(ValueError, match="no such checkpoint file"):
+        register_app.register_clouds(pair.src, pair.tgt, checkpoint_path=path)

@@ -82,6 +82,26 @@ def load_pipeline(
     return modules, cfg, metadata
 
 
+#: register_clouds' loaded pipelines: (task, file, mtime, size) -> load_pipeline's result.
+#: Private, so a caller's own load_pipeline modules (which it may train) are never shared.
+_LOADED: Dict[Tuple[str, str, int, int], Any] = {}
+
+
+def _cached_pipeline(task: str, checkpoint_path: Optional[Path]) -> Any:
+    """:func:`load_pipeline`, read once per file version (loading is ~0.1 s of a 0.6 s call)."""
+    path = Path(checkpoint_path) if checkpoint_path is not None else shipped_weights(task)
+    try:
+        stat = path.stat()
+    except OSError:
+        return load_pipeline(task, checkpoint_path)  # its own error names the problem
+    key = (task, str(path.resolve()), stat.st_mtime_ns, stat.st_size)
+    if key not in _LOADED:
+        if len(_LOADED) >= 4:
+            _LOADED.clear()
+        _LOADED[key] = load_pipeline(task, checkpoint_path)
+    return _LOADED[key]
+
+
 def _prepare_cloud(name: str, points: np.ndarray) -> np.ndarray:
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
@@ -165,7 +185,7 @@ def register_clouds(
     src = _prepare_cloud("src", src)
     tgt = _prepare_cloud("tgt", tgt)
     task = "nonrigid3d" if nonrigid else "rigid3d"
-    modules, cfg, _ = load_pipeline(task, checkpoint_path)
+    modules, cfg, _ = _cached_pipeline(task, checkpoint_path)
     host, head = modules["host"], modules["head"]
     # Every product (diameters, Procrustes, ICP) runs on coordinates of order 1: each cloud is
     # first taken relative to its bounding-box centre and divided by the larger extent, so
