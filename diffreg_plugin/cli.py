@@ -259,6 +259,13 @@ def build_parser() -> argparse.ArgumentParser:
         "only (local); pca and local are invariant to rotations",
     )
     task.add_argument(
+        "--host-features",
+        choices=("ppf", "fpfh", "xyz"),
+        default=None,
+        help="rigid3d/nonrigid3d: the host's point inputs: point-pair features (default), "
+        "plus FPFH descriptors (fpfh; needs open3d), or raw offsets (xyz)",
+    )
+    task.add_argument(
         "--hold-out-scans",
         action="store_true",
         help="rigid3d/nonrigid3d: keep the real scans (the Stanford bunny) out of training",

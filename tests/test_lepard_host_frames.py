@@ -77,3 +77,35 @@ def test_local_frame_leaves_the_cross_layers_without_codes():
     net.cross_positions = True
     c = net(tok0, tok1, None, None, pe0, pe1)
     assert not torch.allclose(a[0], c[0])
+
+
+def test_fpfh_inputs_are_nearly_rotation_invariant_and_precomputable():
+    pytest.importorskip("open3d")
+    from diffreg_plugin.bench.data import pairs3d
+    from diffreg_plugin.bench.hosts.lepard import FPFH_BINS, add_fpfh, fpfh_descriptors
+
+    pair = pairs3d.make_rigid_pairs(["procedural/13"], 1, "3dmatch", 400, 30.0, seed=1,
+                                    noise=0.0, outlier_ratio=0.0)[0]  # fmt: skip
+    src = torch.from_numpy(pair.src)
+    mask = torch.ones(1, len(src), dtype=torch.bool)
+    fpfh = fpfh_descriptors(src[None], mask)
+    assert fpfh.shape == (1, len(src), FPFH_BINS)
+    sums = fpfh.reshape(1, -1, 3, 11).sum(-1)  # 1 per histogram (0 for an isolated point)
+    assert ((sums - 1).abs() < 1e-5).all()
+    # Normals toward the centroid turn with the cloud; what changes is where the estimated
+    # normals or neighbour sets are not determined (sharp edges, ties): a few bins of a few points
+    diff = (fpfh_descriptors(moved(src, 1)[None], mask) - fpfh).abs().amax(-1)
+    assert float(diff.median()) < 0.06, float(diff.median())
+    torch.manual_seed(0)
+    cfg = LepardHostConfig(d_model=48, n_heads=4, n_layers=2, position_frame="local",
+                           input_features="fpfh")  # fmt: skip
+    host = LepardHost(cfg).eval()
+    batch = make_lepard_batch([src], [src[:300]], num_superpoints=32)
+    with torch.no_grad():
+        base = host(batch)["conf_matrix_pred"]
+        cached = add_fpfh(batch)
+        assert "src_fpfh" not in batch  # a copy: the caller's dict is left alone
+        torch.testing.assert_close(host(cached)["conf_matrix_pred"], base)
+    wrong = dict(cached, src_fpfh=cached["src_fpfh"][..., :10])
+    with pytest.raises(ValueError, match="fpfh"):
+        host(wrong)

@@ -43,6 +43,7 @@ import math
 import numbers
 from typing import Any, Optional, Sequence, Union
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -57,7 +58,9 @@ from diffreg_plugin.projections import dual_softmax
 
 __all__ = [
     "CoarseTransformer",
+    "add_fpfh",
     "canonical_frame",
+    "fpfh_descriptors",
     "LepardHost",
     "LepardHostConfig",
     "LepardHostLoss",
@@ -70,7 +73,7 @@ __all__ = [
     "random_transform",
 ]
 
-INPUT_FEATURES = ("ppf", "xyz")
+INPUT_FEATURES = ("ppf", "xyz", "fpfh")
 POSITION_FRAMES = ("raw", "pca", "local")
 
 
@@ -289,7 +292,9 @@ class LepardHostConfig(Config):
     d_model: feature width (divisible by 6 for the 3D rotary codes; d_model / n_heads even).
     n_heads, n_layers: the coarse transformer (alternating self and cross layers).
     knn: raw neighbours per superpoint in the encoder.
-    input_features: "ppf" (rotation-invariant, default) or "xyz" (the neighbours' offsets scaled
+    input_features: "ppf" (rotation-invariant, default), "fpfh" (the "ppf" inputs plus each
+        neighbour's FPFH descriptor, :func:`fpfh_descriptors`: rotation-invariant with a much
+        wider context; needs open3d) or "xyz" (the neighbours' offsets scaled
         by the item's neighbourhood size: orientation-dependent).
     voxel_size: rotary voxel size in the data's units (about the superpoint spacing).
     position_frame: where the transformer's rotary codes are computed: "raw" (the data's own
@@ -354,7 +359,7 @@ class PointEncoder(nn.Module):
             )
         self.knn = knn
         self.input_features = input_features
-        n_in = 7 if input_features == "ppf" else 4
+        n_in = {"ppf": 7, "xyz": 4, "fpfh": 7 + FPFH_BINS}[input_features]
         self.mlp = nn.Sequential(
             nn.Linear(n_in, d_model), nn.ReLU(), nn.Linear(d_model, d_model), nn.ReLU(),
             nn.Linear(d_model, d_model),
@@ -373,21 +378,34 @@ class PointEncoder(nn.Module):
         if phase != "coarse":
             raise ValueError(f"phase: this backbone has only the 'coarse' phase, got {phase!r}")
         f0 = self.encode(
-            data["src_points"], data["src_points_mask"], data["s_pcd"], data["src_mask"]
-        )
+            data["src_points"], data["src_points_mask"], data["s_pcd"], data["src_mask"],
+            data.get("src_fpfh"),
+        )  # fmt: skip
         f1 = self.encode(
-            data["tgt_points"], data["tgt_points_mask"], data["t_pcd"], data["tgt_mask"]
-        )
+            data["tgt_points"], data["tgt_points_mask"], data["t_pcd"], data["tgt_mask"],
+            data.get("tgt_fpfh"),
+        )  # fmt: skip
         return f0, f1
 
-    def encode(self, points: Tensor, points_mask: Tensor, centres: Tensor, mask: Tensor) -> Tensor:
-        """(B, M, d) features of the superpoints ``centres`` (B, M, 3) in ``points`` (B, P, 3)."""
+    def encode(
+        self,
+        points: Tensor,
+        points_mask: Tensor,
+        centres: Tensor,
+        mask: Tensor,
+        fpfh: Optional[Tensor] = None,
+    ) -> Tensor:
+        """(B, M, d) features of the superpoints ``centres`` (B, M, 3) in ``points`` (B, P, 3).
+
+        ``fpfh``: (B, P, 33) precomputed :func:`fpfh_descriptors` of ``points`` (the batch
+        keys ``src_fpfh`` / ``tgt_fpfh``, see :func:`add_fpfh`); None = computed here.
+        """
         B, M, _ = centres.shape
         d = self.out.out_features
         if M == 0 or points.shape[1] == 0:
             return centres.new_zeros(B, M, d) + 0.0 * self.out.weight.sum()
         with torch.no_grad():
-            inputs, valid = self.local_inputs(points, points_mask, centres, mask)
+            inputs, valid = self.local_inputs(points, points_mask, centres, mask, fpfh)
         h = self.mlp(inputs.to(self.out.weight.dtype))
         h = h.masked_fill(~valid[..., None], float("-inf")).amax(2)  # max-pool the neighbours
         h = torch.where(mask[..., None], h, torch.zeros_like(h))
@@ -395,7 +413,12 @@ class PointEncoder(nn.Module):
         return self.out(h) * mask[..., None].to(h.dtype)
 
     def local_inputs(
-        self, points: Tensor, points_mask: Tensor, centres: Tensor, mask: Tensor
+        self,
+        points: Tensor,
+        points_mask: Tensor,
+        centres: Tensor,
+        mask: Tensor,
+        fpfh: Optional[Tensor] = None,
     ) -> tuple[Tensor, Tensor]:
         """Per-neighbour inputs (B, M, k, F) and their validity (B, M, k), standardised per item."""
         k = min(self.knn, points.shape[1])
@@ -429,7 +452,14 @@ class PointEncoder(nn.Module):
         shape = evals.clamp_min(0) / evals.clamp_min(0).sum(-1, keepdim=True).clamp_min(1e-12)
         shape = shape[:, :, None, :].expand(-1, -1, k, -1)
         feats = torch.cat([r, cos_n, cos_a, spread, shape], -1) * w
-        return _masked_standardise(feats, w.bool(), dim=(1, 2)) * w, valid
+        feats = _masked_standardise(feats, w.bool(), dim=(1, 2)) * w
+        if self.input_features == "fpfh":
+            if fpfh is None:
+                fpfh = fpfh_descriptors(points, points_mask)  # (B, P, 33)
+            check_tensor("fpfh", fpfh, (points.shape[0], points.shape[1], FPFH_BINS))
+            nb_fpfh = _gather(fpfh, idx.reshape(idx.shape[0], -1)).reshape(*idx.shape, -1)
+            feats = torch.cat([feats, nb_fpfh.to(feats.dtype) * w], -1)
+        return feats, valid
 
 
 class CoarseTransformer(nn.Module):
@@ -786,6 +816,70 @@ def _masked_standardise(x: Tensor, valid: Tensor, dim: Any, eps: float = 1e-5) -
     mean = (x * w).sum(dim, keepdim=True) / count
     var = (((x - mean) * w) ** 2).sum(dim, keepdim=True) / count
     return (x - mean) * torch.rsqrt(var + eps)
+
+
+#: Bins of an FPFH descriptor (3 angle histograms of 11 bins).
+FPFH_BINS = 33
+
+
+def fpfh_descriptors(
+    points: Tensor, mask: Tensor, normal_radius: float = 0.06, feature_radius: float = 0.15
+) -> Tensor:
+    """Open3D's FPFH descriptor of every valid point (rotation-invariant local geometry).
+
+    Normals within ``normal_radius`` (up to 30 neighbours), FPFH within ``feature_radius`` (up
+    to 100 neighbours), the radii in the points' units (the defaults are Open3D's recipe, 2 and 5
+    voxels, at the benchmark's FPFH voxel of 0.03 object diameters). The normals point toward
+    the cloud's centroid, so a rotation of the cloud leaves the descriptors unchanged (up to
+    Open3D's float rounding). Each 11-bin histogram is scaled to sum to 1 (0 for a point with
+    no neighbour). Computed on the CPU without gradient.
+
+    Args:
+        points: (B, P, 3). mask: (B, P) bool, True = valid.
+
+    Returns:
+        (B, P, 33) float32 on ``points``' device; 0 at invalid points.
+
+    Raises:
+        ImportError: when open3d is missing (says what to install).
+    """
+    try:
+        import open3d as o3d
+    except ImportError as err:
+        raise ImportError(
+            "input_features='fpfh' needs open3d: install the 'bench3d' extra or open3d-cpu "
+            f"(on Debian open3d also needs the system library libusb-1.0-0) ({err})"
+        ) from err
+    B, P, _ = points.shape
+    out = torch.zeros(B, P, FPFH_BINS)
+    normal = o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=30)
+    feature = o3d.geometry.KDTreeSearchParamHybrid(radius=feature_radius, max_nn=100)
+    for b in range(B):
+        keep = mask[b].cpu()
+        if int(keep.sum()) < 3:
+            continue
+        xyz = points[b].detach().cpu().double()[keep].numpy()
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz))
+        cloud.estimate_normals(normal)
+        # Toward the centroid: a sign that turns with the cloud (Open3D's default sign does not,
+        # and FPFH changes with the normals' signs).
+        cloud.orient_normals_towards_camera_location(xyz.mean(0))
+        hist = torch.from_numpy(
+            np.array(o3d.pipelines.registration.compute_fpfh_feature(cloud, feature).data).T
+        ).float()  # (P_b, 33)
+        hist = hist.reshape(-1, 3, 11)
+        hist = hist / hist.sum(-1, keepdim=True).clamp_min(1e-12)
+        out[b, keep] = hist.reshape(-1, FPFH_BINS)
+    return out.to(points.device)
+
+
+def add_fpfh(data: dict) -> dict:
+    """A copy of a :func:`make_lepard_batch` dict with ``src_fpfh`` / ``tgt_fpfh`` (B, P, 33):
+    the "fpfh" host then reads them instead of recomputing them at every forward pass."""
+    out = dict(data)
+    out["src_fpfh"] = fpfh_descriptors(data["src_points"], data["src_points_mask"])
+    out["tgt_fpfh"] = fpfh_descriptors(data["tgt_points"], data["tgt_points_mask"])
+    return out
 
 
 def canonical_frame(points: Tensor, mask: Tensor) -> Tensor:

@@ -84,9 +84,11 @@ from diffreg_plugin._io import write_json
 from diffreg_plugin.api import MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.bench.data import pairs3d as data3d
 from diffreg_plugin.bench.hosts.lepard import (
+    INPUT_FEATURES,
     POSITION_FRAMES,
     LepardHost,
     LepardHostLoss,
+    add_fpfh,
     make_lepard_batch,
 )
 from diffreg_plugin.bench.reporting import (
@@ -173,7 +175,8 @@ class Registration3DConfig(Config):
     clipping at 1; the same for host alone and joint training.
     d_model, n_heads, host_layers, knn, voxel_size: the host (and the head's width).
     host_frame: the host's ``position_frame`` ("raw" as Lepard; "pca" or "local": invariant
-    to a rotation of either cloud, see :class:`LepardHostConfig`).
+    to a rotation of either cloud, see :class:`LepardHostConfig`). host_features: its
+    ``input_features`` ("ppf"; "fpfh" adds FPFH descriptors, needs open3d).
     head_layers: attention layers of the head. match_radius: coarse ground-truth radius.
     head_self_condition, head_matchability: the head's ``self_condition`` and
     ``matchability_weight``; None = the head's default.
@@ -203,6 +206,7 @@ class Registration3DConfig(Config):
     n_heads: int = 4
     host_layers: int = 4
     host_frame: str = "raw"
+    host_features: str = "ppf"
     head_layers: int = 4
     head_self_condition: Optional[float] = None
     head_matchability: Optional[float] = None
@@ -227,6 +231,10 @@ class Registration3DConfig(Config):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.host_features not in INPUT_FEATURES:
+            raise ValueError(
+                f"host_features: expected one of {INPUT_FEATURES}, got {self.host_features!r}"
+            )
         if self.host_frame not in POSITION_FRAMES:
             raise ValueError(
                 f"host_frame: expected one of {POSITION_FRAMES}, got {self.host_frame!r}"
@@ -364,17 +372,20 @@ def _meshes(split_seed: int, hold_out_scans: bool = False) -> Tuple[List[str], L
 
 
 def lepard_batch(pair: Any, cfg: Registration3DConfig) -> dict:
-    """A one-pair Lepard batch (superpoints, masks, ground truth) of a data3d pair."""
+    """A one-pair Lepard batch (superpoints, masks, ground truth) of a data3d pair (with the
+    FPFH descriptors when the host reads them, computed once here)."""
     src, tgt = torch.from_numpy(pair.src), torch.from_numpy(pair.tgt)
     if isinstance(pair, data3d.RigidPair):
         T = torch.from_numpy(pair.transform)[None]
-        return make_lepard_batch(
+        batch = make_lepard_batch(
             [src], [tgt], T, num_superpoints=cfg.superpoints, match_radius=cfg.match_radius
         )
-    return make_lepard_batch(
-        [src], [tgt], None, [torch.from_numpy(pair.flow)],
-        num_superpoints=cfg.superpoints, match_radius=cfg.match_radius,
-    )  # fmt: skip
+    else:
+        batch = make_lepard_batch(
+            [src], [tgt], None, [torch.from_numpy(pair.flow)],
+            num_superpoints=cfg.superpoints, match_radius=cfg.match_radius,
+        )  # fmt: skip
+    return add_fpfh(batch) if cfg.host_features == "fpfh" else batch
 
 
 def make_train_pairs(task: str, cfg: Registration3DConfig) -> List[Any]:
@@ -438,6 +449,7 @@ def build_host(cfg: Registration3DConfig, seed: int) -> LepardHost:
         return LepardHost(
             d_model=cfg.d_model, n_heads=cfg.n_heads, n_layers=cfg.host_layers, knn=cfg.knn,
             voxel_size=cfg.voxel_size, position_frame=cfg.host_frame,
+            input_features=cfg.host_features,
         )  # fmt: skip
 
 
@@ -1107,7 +1119,8 @@ def write_outputs(
 def main(args: Any) -> int:
     """``diffreg bench rigid3d|nonrigid3d`` (options parsed by the CLI)."""
     options = {"iterations": "iterations", "test_pairs": "test_pairs", "test_sets": "test_sets",
-               "train_rotation": "train_rotation_deg", "host_frame": "host_frame"}  # fmt: skip
+               "train_rotation": "train_rotation_deg", "host_frame": "host_frame",
+               "host_features": "host_features"}  # fmt: skip
     overrides = {
         field: value for key, field in options.items()
         if (value := getattr(args, key, None)) is not None
