@@ -266,6 +266,11 @@ def build_parser() -> argparse.ArgumentParser:
         "plus FPFH descriptors (fpfh; needs open3d), or raw offsets (xyz)",
     )
     task.add_argument(
+        "--icp",
+        action="store_true",
+        help="rigid3d: refine the learned rows' RANSAC poses with ICP (as diffreg register does)",
+    )
+    task.add_argument(
         "--hold-out-scans",
         action="store_true",
         help="rigid3d/nonrigid3d: keep the real scans (the Stanford bunny) out of training",
@@ -334,9 +339,10 @@ def build_parser() -> argparse.ArgumentParser:
     register.add_argument(
         "--samples",
         type=_positive_int,
-        default=1,
+        default=None,
         metavar="K",
-        help="draw K sampling chains and keep the most consistent one (default: 1)",
+        help="draw K sampling chains and keep the most consistent one (default: 8 rigid, "
+        "1 non-rigid)",
     )
     register.add_argument(
         "--no-icp", action="store_true", help="rigid: keep the RANSAC pose (no ICP refinement)"

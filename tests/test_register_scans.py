@@ -67,11 +67,12 @@ def test_cli_passes_the_3d_bench_set_options(monkeypatch):
     monkeypatch.setattr(r3d, "run", lambda task, **kw: seen.update(kw, task=task))
     args = cli.build_parser().parse_args(
         ["bench", "rigid3d", "--test-sets", "partial@180", "3dmatch", "--train-rotation", "180",
-         "--host-frame", "pca", "--hold-out-scans"]
+         "--host-frame", "pca", "--hold-out-scans", "--host-features", "fpfh", "--icp"]
     )  # fmt: skip
     assert r3d.main(args) == 0
     assert seen["test_sets"] == ["partial@180", "3dmatch"] and seen["train_rotation_deg"] == 180
     assert seen["host_frame"] == "pca" and seen["hold_out_scans"] is True
+    assert seen["host_features"] == "fpfh" and seen["icp"] is True
     assert r3d.make_config(test_sets=seen["test_sets"]).test_sets == ("partial@180", "3dmatch")
 
 

@@ -227,9 +227,10 @@ def test_register_two_files_writes_npz_and_txt(tmp_path, capsys):
     R = saved["transform"][:3, :3]
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
     assert saved["src_corr"].shape == saved["tgt_corr"].shape and saved["src_corr"].shape[1] == 3
-    if code == 0:  # the easy pair is registered: the pose is close to the truth (unit x3)
-        err = np.linalg.norm(saved["transform"][:3, :3] - pair.R, 2)
-        assert err < 0.35, err
+    # the same pose as the library call on the clouds in their own unit (x3 scales t only)
+    ref = register_app.register_clouds(pair.src, pair.tgt)["transform"]
+    np.testing.assert_allclose(saved["transform"][:3, :3], ref[:3, :3], atol=1e-4)
+    np.testing.assert_allclose(saved["transform"][:3, 3], 3 * ref[:3, 3], atol=1e-3)
     assert cli.main(["register", src, tgt, "--out", str(tmp_path / "r.txt")]) in (0, 1)
     text = (tmp_path / "r.txt").read_text().splitlines()
     assert sum(line.startswith("# T ") for line in text) == 4

@@ -109,8 +109,12 @@ def _views(task: str, modules: dict, cfg: Any, pair: Any, batch: dict, seed: int
     with torch.no_grad():
         alone = host_alone(dict(batch))
         own = host(dict(batch))
-    wrap(host, "lepard", head, eval_mode="replace", num_steps=cfg.steps,
-         sample_kwargs={"return_trajectory": True}, seed=seed, threshold=cfg.threshold)  # fmt: skip
+    from diffreg_plugin.apps.register import DEFAULT_SAMPLES
+
+    # the chain diffreg register keeps: the best of its default number of chains
+    kwargs = {"return_trajectory": True, "num_samples": DEFAULT_SAMPLES[task]}
+    wrap(host, "lepard", head, eval_mode="replace", num_steps=cfg.steps, sample_kwargs=kwargs,
+         seed=seed, threshold=cfg.threshold)  # fmt: skip
     try:
         with torch.no_grad():
             refined = host(dict(batch))
@@ -226,7 +230,8 @@ def main(args: argparse.Namespace) -> int:
                     views["gt"],
                     out / f"demo_trajectory_{task}.png",
                     title=f"{task}: the head's estimate over {cfg.steps} sampling steps from "
-                    "noise (rows/columns in ground-truth order)",
+                    f"noise (the kept chain of {register_app.DEFAULT_SAMPLES[task]}; "
+                    "rows/columns in ground-truth order)",
                 )
             except ImportError as err:
                 print(f"no figure: {err}")

@@ -31,6 +31,7 @@ from diffreg_plugin.geometry import icp_refine, interpolate_flow, ransac_procrus
 from diffreg_plugin.wrap import unwrap, wrap
 
 __all__ = [
+    "DEFAULT_SAMPLES",
     "MIN_POINTS",
     "load_pipeline",
     "main_register",
@@ -42,6 +43,10 @@ __all__ = [
 
 #: Fewest distinct points per cloud that ``register`` accepts (fewer give too few superpoints).
 MIN_POINTS = 16
+
+#: Sampling chains per call by task (``register_clouds(samples=None)``): the best of 8 rigid
+#: chains by RANSAC inliers; one non-rigid chain (best of K did not help on that bench).
+DEFAULT_SAMPLES = {"rigid3d": 8, "nonrigid3d": 1}
 
 
 def shipped_weights(task: str) -> Path:
@@ -134,7 +139,7 @@ def register_clouds(
     checkpoint_path: Optional[Path] = None,
     steps: Optional[int] = None,
     warm: bool = False,
-    samples: int = 1,
+    samples: Optional[int] = None,
     refine: bool = True,
     fallback: Optional[str] = None,
     seed: int = 0,
@@ -155,7 +160,9 @@ def register_clouds(
         steps: sampling steps (default: the config's ``steps``; with ``warm`` its warm steps).
         warm: warm-start from the host's own matrix (``warm_start_t``) instead of pure noise.
         samples: K independent sampling chains, the best one by the head's consistency score
-            (``sample(..., num_samples=K)``: the benchmark's "best of K" rows); 1 = one chain.
+            (``sample(..., num_samples=K)``: the benchmark's "best of K" rows); 1 = one chain;
+            None = :data:`DEFAULT_SAMPLES` (rigid 8: on the SO(3) bench best of 8 is above one
+            chain by 0.15 RR or more, at about 1.3-1.6 times the time).
         refine: rigid: refine the RANSAC pose with point-to-point ICP (:func:`icp_refine`).
         fallback: rigid: ``"fpfh"`` also runs FPFH + RANSAC (+ ICP with ``refine``; needs
             open3d) and keeps whichever pose has the larger :func:`pose_overlap`; None = the
@@ -213,7 +220,8 @@ def register_clouds(
     )  # fmt: skip
     k = steps if steps is not None else (cfg.warm_steps if warm else cfg.steps)
     kwargs: Dict[str, Any] = {"init": "prior", "start_t": cfg.warm_start_t} if warm else {}
-    if check_int("samples", samples, 1) > 1:
+    samples = DEFAULT_SAMPLES[task] if samples is None else check_int("samples", samples, 1)
+    if samples > 1:
         kwargs["num_samples"] = samples
     wrap(host, "lepard", head, eval_mode="replace", num_steps=int(k), sample_kwargs=kwargs,
          seed=seed, threshold=cfg.threshold)  # fmt: skip
@@ -352,13 +360,13 @@ def main_register(args: Any) -> int:
         try:
             result = register_clouds(
                 src, tgt, nonrigid=args.nonrigid, checkpoint_path=args.checkpoint,
-                steps=args.steps, warm=args.warm, samples=getattr(args, "samples", 1),
+                steps=args.steps, warm=args.warm, samples=getattr(args, "samples", None),
                 refine=not args.no_icp,
                 fallback=getattr(args, "fallback", None), seed=args.seed,
             )  # fmt: skip
         finally:
             torch.set_num_threads(previous)
-    except ValueError as err:
+    except (ValueError, ImportError) as err:  # ImportError: open3d for FPFH (host or fallback)
         print(f"diffreg register: error: {err}", file=sys.stderr)
         return 2
     if result["note"]:

@@ -1125,8 +1125,9 @@ def main(args: Any) -> int:
         field: value for key, field in options.items()
         if (value := getattr(args, key, None)) is not None
     }  # fmt: skip
-    if getattr(args, "hold_out_scans", False):
-        overrides["hold_out_scans"] = True
+    for flag in ("hold_out_scans", "icp"):
+        if getattr(args, flag, False):
+            overrides[flag] = True
     run(args.task, quick=args.quick, seeds=args.seeds, out=args.out,
         progress=not getattr(args, "no_progress", False),
         save_models=getattr(args, "save_models", None), **overrides)  # fmt: skip

@@ -5,11 +5,12 @@ The only real 3D scan that ships inside the project's dependencies is the Stanfo
 pyvista and pybullet_data are modelled shapes). From it the runner cuts pairs of partial views
 (overlap 30-80 %, the ``partial`` preset, 1024 points a view, the benchmark's noise and
 outliers) in two rotation ranges, up to 45 degrees and the whole of SO(3), and registers each
-pair four ways:
+pair five ways:
 
 - ``learned``: :func:`~diffreg_plugin.apps.register.register_clouds` without ICP (the learned
-  correspondences and RANSAC alone);
-- ``learned_icp``: the same plus ICP (``diffreg register``'s default);
+  correspondences, best of 8 chains, and RANSAC alone);
+- ``one_chain``: one sampling chain instead of the default best of 8, plus ICP;
+- ``learned_icp``: the default best of 8 chains plus ICP (``diffreg register``'s default);
 - ``fallback``: the same plus ``--fallback fpfh`` (the better of the two poses by
   :func:`~diffreg_plugin.apps.register.pose_overlap`);
 - ``fpfh``: Open3D's FPFH + RANSAC + ICP alone (:func:`~diffreg_plugin.bench.baselines.
@@ -42,6 +43,7 @@ __all__ = ["ROWS", "SETS", "main", "run"]
 #: Row key -> label, in table order.
 ROWS: Dict[str, str] = {
     "learned": "register, learned (no ICP)",
+    "one_chain": "register --samples 1 (+ ICP)",
     "learned_icp": "register, learned + ICP",
     "fallback": "register --fallback fpfh",
     "fpfh": "FPFH+RANSAC+ICP (open3d)",
@@ -68,6 +70,7 @@ def _register(row: str, pair: Any, checkpoint: Optional[Path], seed: int) -> Dic
     else:
         out = register_clouds(
             pair.src, pair.tgt, checkpoint_path=checkpoint, refine=row != "learned",
+            samples=1 if row == "one_chain" else None,
             fallback="fpfh" if row == "fallback" else None, seed=seed,
         )  # fmt: skip
         R, t, method = out["transform"][:3, :3], out["transform"][:3, 3], out["method"]

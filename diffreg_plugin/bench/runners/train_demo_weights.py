@@ -62,10 +62,19 @@ IMAGE2D_TRAINING: Dict[str, Any] = {
     "test_pairs": 48, "test_seed": 1, "sample_steps": 4, "warm_steps": 2, "warm_start_t": 300,
 }  # fmt: skip
 
-#: Overrides of the benchmark's full-mode config for the shipped models (none: the shipped
-#: models are the benchmark's seed-0 models; width 72 keeps a task's three modules near 1.4 MB
-#: in float16).
-DEMO_CONFIG: Dict[str, Any] = {}
+#: Overrides of the benchmark's full-mode config for the shipped models, per task (width 72
+#: keeps a task's three modules near 1.4 MB in float16). rigid3d: the full-SO(3) recipe of
+#: issue 13 (a rotation-invariant host: FPFH inputs, principal-axis codes in self-attention
+#: only; training rotations over all of SO(3); the real scan held out; ICP in the learned rows;
+#: the test sets of the README's SO(3) table). nonrigid3d: the benchmark's defaults.
+DEMO_CONFIG: Dict[str, Dict[str, Any]] = {
+    "rigid3d": {
+        "host_features": "fpfh", "host_frame": "local", "train_rotation_deg": 180.0,
+        "hold_out_scans": True, "icp": True,
+        "test_sets": ("partial@180", "3dmatch@180", "partial@60"),
+    },
+    "nonrigid3d": {},
+}  # fmt: skip
 
 
 def train_and_save(
@@ -90,7 +99,7 @@ def train_and_save(
     """
     if task == "image2d":
         return train_image2d(out_dir, seed=seed, progress=progress, **overrides)
-    options = dict(DEMO_CONFIG)
+    options = dict(DEMO_CONFIG.get(task, {}))
     options.update(overrides)
     cfg = r3d.make_config(**options)
     previous = torch.get_num_threads()
