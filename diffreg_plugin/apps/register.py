@@ -162,7 +162,7 @@ def register_clouds(
         samples: K independent sampling chains, the best one by the head's consistency score
             (``sample(..., num_samples=K)``: the benchmark's "best of K" rows); 1 = one chain;
             None = :data:`DEFAULT_SAMPLES` (rigid 8: on the SO(3) bench best of 8 is above one
-            chain by 0.15 RR or more, at about 1.3-1.6 times the time).
+            chain by 0.12-0.15 RR, at 1.2-1.6 times the time).
         refine: rigid: refine the RANSAC pose with point-to-point ICP (:func:`icp_refine`).
         fallback: rigid: ``"fpfh"`` also runs FPFH + RANSAC (+ ICP with ``refine``; needs
             open3d) and keeps whichever pose has the larger :func:`pose_overlap`; None = the
@@ -183,6 +183,8 @@ def register_clouds(
     Raises:
         ValueError: naming the cloud: NaN or Inf, fewer than :data:`MIN_POINTS` distinct
             points, all points identical; or an unusable checkpoint.
+        ImportError: open3d is missing for an FPFH host (the shipped rigid3d weights) or for
+            ``fallback="fpfh"``.
     """
     start = time.perf_counter()
     if fallback not in (None, "fpfh"):
