@@ -194,6 +194,12 @@ def test_demo_runs_with_shipped_weights(tmp_path, capsys):
         assert label in out
     report = json.loads((tmp_path / "demo_3d.json").read_text())
     assert set(report["tasks"]) == {"rigid3d", "nonrigid3d"}
+    rigid = report["tasks"]["rigid3d"]
+    assert any("SO(3)" in name for name in rigid["sets"])  # the shipped weights' test sets
+    mean = rigid["trajectory_mean"]
+    assert [s["step"] for s in mean] == [s["step"] for s in rigid["trajectory"]]
+    assert all(0 <= s["gt_share"] <= 1 and 0 <= s["inlier_ratio"] <= 1 for s in mean)
+    assert "mean over the" in out
     for name in ("demo_correspondences.png", "demo_trajectory_rigid3d.png",
                  "demo_trajectory_nonrigid3d.png"):  # fmt: skip
         assert (tmp_path / name).stat().st_size > 0

@@ -207,16 +207,22 @@ def main(args: argparse.Namespace) -> int:
                         for row in rows
                     },
                 }  # fmt: skip
-            first = next(iter(sets))
-            views = _views(task, modules, cfg, sets[first][0], batches[first][0], args.seed)
+            every = [_views(task, modules, cfg, p, b, args.seed)
+                     for name in sets for p, b in zip(sets[name], batches[name])]  # fmt: skip
+            views = every[0]  # the first pair's matches and matrices are drawn
             panels += views["panels"]
             result["trajectory"] = views["steps"]
+            result["trajectory_mean"] = _mean_trajectory([v["steps"] for v in every])
             result["ordering"] = r3d.ordering(result)
             result["wall_clock_s"] = time.perf_counter() - start
             print(r3d.format_table(result, rows=rows, title=f"demo, {task} (example pairs)"))
             print("sampling trajectory on the first pair: " + ", ".join(
                 f"step {s['step']}: {s['gt_matches_found']}/{s['gt_matches']} GT matches "
                 f"({s['matches']} read out, IR {s['inlier_ratio']:.2f})" for s in views["steps"]
+            ))  # fmt: skip
+            print(f"mean over the {len(every)} example pairs: " + ", ".join(
+                f"step {s['step']}: GT share {s['gt_share']:.2f}, IR {s['inlier_ratio']:.2f}"
+                for s in result["trajectory_mean"]
             ))  # fmt: skip
             print()
             report["tasks"][task] = result
@@ -257,6 +263,19 @@ def main(args: argparse.Namespace) -> int:
     print(f"demo finished in {report['wall_clock_s']:.0f} s; wrote "
           + ", ".join(str(p) for p in written))  # fmt: skip
     return 0
+
+
+def _mean_trajectory(trajectories: List[List[dict]]) -> List[dict]:
+    """Per step, the mean over pairs of the share of GT matches found and of the IR."""
+    return [
+        {
+            "step": k + 1,
+            "gt_share": float(np.mean([t[k]["gt_matches_found"] / max(1, t[k]["gt_matches"])
+                                       for t in trajectories])),
+            "inlier_ratio": float(np.mean([t[k]["inlier_ratio"] for t in trajectories])),
+        }
+        for k in range(len(trajectories[0]))
+    ]  # fmt: skip
 
 
 def _subset(n: int, most: int) -> List[int]:
