@@ -333,3 +333,15 @@ def test_real_files_follow_the_key_rules():
         model = lg.load_extractor("aliked", _weight_or_skip(f"{name}.pth"))
         assert model.model_name == name and not model.training
     assert not _scm_modules()
+
+
+def test_weights_installed_is_false_when_any_file_is_missing():
+    assert lg.weights_installed() is True  # nothing asked for
+    assert lg.weights_installed("no-such-file.pth") is False
+    try:
+        lg.find_weight_file("disk_lightglue.pth")
+        present = True
+    except FileNotFoundError:
+        present = False
+    assert lg.weights_installed("disk_lightglue.pth") is present
+    assert lg.weights_installed("disk_lightglue.pth", "no-such-file.pth") is False

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from diffreg_plugin import cli, metrics
 from diffreg_plugin.apps import register as register_app
@@ -16,6 +17,10 @@ needs_rigid_weights = pytest.mark.skipif(
 needs_bunny = pytest.mark.skipif(
     "pybullet/bunny" not in data3d.available_meshes(), reason="pybullet (bench3d) not installed"
 )
+
+
+def _t(a):
+    return torch.from_numpy(np.asarray(a, dtype=np.float64))
 
 
 def test_set_specs_name_each_set_by_overlap_and_rotation():
@@ -74,12 +79,6 @@ def test_cli_passes_the_3d_bench_set_options(monkeypatch):
     assert seen["host_frame"] == "pca" and seen["hold_out_scans"] is True
     assert seen["host_features"] == "fpfh" and seen["icp"] is True
     assert r3d.make_config(test_sets=seen["test_sets"]).test_sets == ("partial@180", "3dmatch")
-
-
-def _t(a):
-    import torch
-
-    return torch.from_numpy(np.asarray(a, dtype=np.float64))
 
 
 def test_pose_overlap_counts_source_points_landing_on_the_target():

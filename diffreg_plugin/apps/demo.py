@@ -77,20 +77,9 @@ def main_permutation(args: argparse.Namespace) -> int:
 def example_pairs(task: str, cfg: Any, count: int) -> Dict[str, List[Any]]:
     """Example pairs per test set of ``cfg`` (its overlap and rotation range; the shipped
     rigid3d weights' sets are at full SO(3)), from the held-out meshes, with fixed seeds."""
-    from diffreg_plugin.bench.data import pairs3d as data3d
     from diffreg_plugin.bench.runners import registration3d
 
-    _, test_ids = registration3d._meshes(cfg.data_seed)
-    pairs = {}
-    for k, (name, preset, rotation) in enumerate(registration3d.set_specs(task, cfg)):
-        seed = EXAMPLE_SEED + k
-        if task == "rigid3d":
-            pairs[name] = data3d.make_rigid_pairs(
-                test_ids, count, preset, cfg.points, max_rotation_deg=rotation, seed=seed
-            )
-        else:
-            pairs[name] = data3d.make_nonrigid_pairs(test_ids, count, preset, cfg.points, seed=seed)
-    return pairs
+    return registration3d.make_test_sets(task, cfg, pairs=count, seed=EXAMPLE_SEED)
 
 
 def _gt_matrix(batch: dict) -> np.ndarray:

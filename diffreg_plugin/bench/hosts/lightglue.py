@@ -71,6 +71,7 @@ __all__ = [
     "convert_lighterglue_state_dict",
     "convert_lightglue_state_dict",
     "find_weight_file",
+    "weights_installed",
     "lightglue_state_keys",
     "load_extractor",
     "load_lightglue",
@@ -198,6 +199,16 @@ def find_weight_file(name: str) -> Path:
             f"{relative} (looked at {located}); " + hint
         )
     return located.resolve()
+
+
+def weights_installed(*names: str) -> bool:
+    """Whether every one of these :func:`find_weight_file` names is installed."""
+    try:
+        for name in names:
+            find_weight_file(name)
+    except FileNotFoundError:
+        return False
+    return True
 
 
 def _resolve(path: Optional[PathLike], default_name: str) -> Path:

@@ -401,19 +401,27 @@ def make_train_pairs(task: str, cfg: Registration3DConfig) -> List[Any]:
     )
 
 
-def make_test_sets(task: str, cfg: Registration3DConfig) -> Dict[str, List[Any]]:
-    """Test set name -> pairs of the held-out meshes (seeds distinct from the training pairs)."""
+def make_test_sets(
+    task: str, cfg: Registration3DConfig, pairs: Optional[int] = None, seed: Optional[int] = None
+) -> Dict[str, List[Any]]:
+    """Test set name -> pairs of the held-out meshes (:func:`set_specs`: each set's overlap
+    and rotation range).
+
+    ``pairs`` per set (default ``cfg.test_pairs``); set ``k`` is drawn with seed ``seed + k``
+    (default ``cfg.data_seed + 1000``: distinct from the training pairs' seed).
+    """
     _, test_ids = _meshes(cfg.data_seed)
+    count = cfg.test_pairs if pairs is None else pairs
+    first = cfg.data_seed + 1000 if seed is None else seed
     sets = {}
     for k, (name, preset, rotation) in enumerate(set_specs(task, cfg)):
-        seed = cfg.data_seed + 1000 + k
         if task == "rigid3d":
             sets[name] = data3d.make_rigid_pairs(
-                test_ids, cfg.test_pairs, preset, cfg.points, max_rotation_deg=rotation, seed=seed
+                test_ids, count, preset, cfg.points, max_rotation_deg=rotation, seed=first + k
             )
         else:
             sets[name] = data3d.make_nonrigid_pairs(
-                test_ids, cfg.test_pairs, preset, cfg.points, seed=seed
+                test_ids, count, preset, cfg.points, seed=first + k
             )
     return sets
 
