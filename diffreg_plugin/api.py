@@ -32,6 +32,7 @@ from diffreg_plugin._checks import (
 from diffreg_plugin.config import Config
 from diffreg_plugin.diffusion import (
     RENOISE,
+    SPACINGS,
     X0_UPDATES,
     DDIMSampler,
     NoiseSchedule,
@@ -203,7 +204,8 @@ class DenoiserConfig(Config):
     schedule, num_timesteps: the noise schedule ("cosine" or "linear").
     timestep_embedding: add a sinusoidal embedding of t to the tokens (the official code has none).
     loss: "focal" or "nll"; focal_alpha, focal_gamma: the focal loss's constants.
-    spacing: default timestep spacing of ``sample`` ("trailing", "linspace", "diffreg").
+    spacing: default timestep spacing of ``sample`` ("trailing", "quadratic", "linspace",
+        "diffreg"; see ``DDIMSampler.set_timesteps``).
     warm_start_t: default start timestep when ``sample`` gets an ``init`` matrix.
     x0_update: what a sampling step re-noises: "soft" (the projected estimate itself, as
         DDIM) or "hard" (its hard matches, 0/1 mutual maxima above ``x0_threshold``: the form
@@ -265,6 +267,7 @@ class DenoiserConfig(Config):
             raise ValueError(f"warm_start_t must lie in [0, {self.num_timesteps})")
         _check_choice("x0_update", self.x0_update, X0_UPDATES)
         _check_choice("renoise", self.renoise, RENOISE)
+        _check_choice("spacing", self.spacing, SPACINGS)
         _check_unit("x0_threshold", self.x0_threshold, closed=False)
         _check_unit("self_condition", self.self_condition, closed=True)
         w = self.matchability_weight

@@ -27,7 +27,7 @@ SCHEDULES = ("cosine", "linear")
 NOISE_MODELS = ("gaussian", "rigid")
 X0_UPDATES = ("soft", "hard")
 RENOISE = ("ddim", "fresh")
-SPACINGS = ("trailing", "linspace", "diffreg")
+SPACINGS = ("trailing", "quadratic", "linspace", "diffreg")
 
 _DDPM_T = 1000  # the T that DDPM's linear beta range (1e-4, 0.02) was tuned for
 
@@ -325,8 +325,11 @@ class DDIMSampler:
 
         Args:
             num_steps: S >= 1.
-            spacing: "trailing" (t_k = round((start + 1)(1 - k / S)) - 1), "linspace"
-                (round(linspace(start, 0, S))), both ending at the clean end (prev = -1), or
+            spacing: "trailing" (t_k = round((start + 1)(1 - k / S)) - 1), "quadratic"
+                (t_k = round((start + 1)(1 - k / S)^2) - 1: DDIM's quadratic sequence, most
+                steps at low t, where a noised estimate still says which entries match),
+                "linspace" (round(linspace(start, 0, S))), all ending at the clean end
+                (prev = -1), or
                 "diffreg" (the official code: int(linspace(0, start, S + 1)) reversed, pairs of
                 neighbours, so the last step goes to t = 0, not to the clean end).
             start_t: the first timestep, in [0, T); default T - 1. Warm starts use an
@@ -349,13 +352,21 @@ class DDIMSampler:
         if not 0 <= start < T:
             raise ValueError(f"start_t: expected a value in [0, {T}), got {start}")
         S = num_steps
-        if spacing in ("trailing", "linspace") and S > start + 1:
+        if spacing in ("trailing", "quadratic", "linspace") and S > start + 1:
             raise ValueError(
                 f"num_steps: {S} steps need {S} distinct timesteps in [0, {start}]; "
                 f"use num_steps <= start_t + 1 = {start + 1}"
             )
         if spacing == "trailing":
             steps = [_round_half_even((start + 1) * (S - k), S) - 1 for k in range(S)]
+            prev = steps[1:] + [-1]
+        elif spacing == "quadratic":
+            steps = [_round_half_even((start + 1) * (S - k) ** 2, S * S) - 1 for k in range(S)]
+            if len(set(steps)) < S or steps[-1] < 0:
+                raise ValueError(
+                    f"num_steps: {S} quadratic steps from t = {start} would repeat timesteps; "
+                    "use fewer steps or spacing='trailing'"
+                )
             prev = steps[1:] + [-1]
         elif spacing == "linspace":
             if S == 1:

@@ -226,6 +226,9 @@ def test_q_sample_validation(cosine):
 EXPECTED = {
     # (spacing, S, start_t): (timesteps, prev_timesteps)
     ("trailing", 4, None): ([999, 749, 499, 249], [749, 499, 249, -1]),
+    ("quadratic", 4, None): ([999, 561, 249, 61], [561, 249, 61, -1]),
+    ("quadratic", 1, None): ([999], [-1]),
+    ("quadratic", 3, 300): ([300, 133, 32], [133, 32, -1]),
     ("linspace", 4, None): ([999, 666, 333, 0], [666, 333, 0, -1]),
     ("diffreg", 4, None): ([999, 749, 499, 249], [749, 499, 249, 0]),
     ("trailing", 1, None): ([999], [-1]),
@@ -260,6 +263,29 @@ def test_set_timesteps_distinct_descending(cosine, spacing, start):
         prev = sampler.prev_timesteps.tolist()
         assert steps[0] == start and len(set(steps)) == S and steps == sorted(steps, reverse=True)
         assert prev == steps[1:] + [-1] and min(steps) >= 0
+
+
+@pytest.mark.parametrize("start", [3, 300, 999])
+def test_quadratic_spacing_is_the_squared_trailing_fraction(cosine, start):
+    # t_k + 1 = (start + 1) (1 - k / S)^2, rounded: more of the steps at low t than trailing
+    sampler = DDIMSampler(cosine)
+    for S in range(1, 3 if start == 3 else 12):
+        steps = sampler.set_timesteps(S, spacing="quadratic", start_t=start).tolist()
+        want = [(start + 1) * (1 - k / S) ** 2 - 1 for k in range(S)]
+        assert all(abs(a - b) <= 0.5 + 1e-9 for a, b in zip(steps, want))
+        assert len(set(steps)) == S and steps == sorted(steps, reverse=True) and steps[-1] >= 0
+        assert sampler.prev_timesteps.tolist() == steps[1:] + [-1]
+        if S > 1:
+            trailing = sampler.set_timesteps(S, spacing="trailing", start_t=start).tolist()
+            assert all(q <= t for q, t in zip(steps, trailing))
+
+
+def test_quadratic_spacing_refuses_repeated_timesteps(cosine):
+    sampler = DDIMSampler(cosine)
+    with pytest.raises(ValueError, match="num_steps: 80 quadratic steps.*spacing='trailing'"):
+        sampler.set_timesteps(80, spacing="quadratic")
+    with pytest.raises(ValueError, match="num_steps"):
+        sampler.set_timesteps(4, spacing="quadratic", start_t=3)
 
 
 def test_diffreg_spacing_matches_official_loop():
@@ -311,7 +337,7 @@ def test_step_validation(cosine):
 
 
 # ----- the sampler's maths -----------------------------------------------------------------------
-@pytest.mark.parametrize("spacing", ["trailing", "linspace"])
+@pytest.mark.parametrize("spacing", ["trailing", "quadratic", "linspace"])
 @pytest.mark.parametrize("eta", [0.0, 1.0])
 @pytest.mark.parametrize("start_t", [None, 300])
 def test_oracle_ends_exactly_at_x0(cosine, spacing, eta, start_t):

@@ -11,6 +11,7 @@ import torch
 import diffreg_plugin as drp
 from diffreg_plugin.api import MatchingCondition, create_denoiser
 from diffreg_plugin.diffusion import DDIMSampler, NoiseSchedule, q_sample
+from diffreg_plugin.heads.points3d import Deformable3DConfig
 from diffreg_plugin.hypotheses import isometry_score, rigid_inlier_score
 
 
@@ -335,3 +336,14 @@ def test_more_steps_help_on_the_permutation_problem():
     assert four > one + 0.005 and ten > one + 0.005
     soft = dict(x0_update="soft", renoise="ddim")
     assert accuracy(4, **soft) < four and accuracy(10, **soft) < ten
+
+
+def test_spacing_is_checked_with_the_config_and_defaults_per_head():
+    with pytest.raises(ValueError, match="spacing: expected one of"):
+        small_head(spacing="leading")
+    assert small_head().config.spacing == "trailing"
+    # the deformable head's per-point warp reads its input only at low t (see its config)
+    assert Deformable3DConfig().spacing == "quadratic"
+    head = small_head(spacing="quadratic")
+    out = head.sample(make_cond(), 4, return_trajectory=True)
+    assert out.timesteps.tolist() == [999, 561, 249, 61] and len(out.trajectory) == 4

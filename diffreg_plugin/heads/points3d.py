@@ -321,6 +321,10 @@ class Deformable3DConfig(Rigid3DConfig):
     defaults to soft DDIM updates: measured on two trained heads (``bench.chains``), they beat
     hard estimates with fresh noise at 10 steps and for the warm start (4DMatch-like NFMR +0.02
     against +0.005 to +0.01 over 1 step) and tie at 4 steps; the rigid head is the other way.
+    Timesteps default to the "quadratic" spacing (999, 561, 249, 61 at 4 steps): the flow warp
+    reads each row on its own, and a row of 128 columns only shows its match once alpha bar
+    is above about 0.8 (t < 250), so trailing's steps at t = 749 and 499 read noise (measured:
+    4 steps +0.03 NFMR over 1 step against -0.002 with "trailing").
     """
 
     noise: str = "gaussian"
@@ -329,6 +333,7 @@ class Deformable3DConfig(Rigid3DConfig):
     scorer: str = "isometry"
     x0_update: str = "soft"
     renoise: str = "ddim"
+    spacing: str = "quadratic"
 
 
 @DENOISERS.register("rigid3d")
