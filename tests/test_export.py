@@ -68,7 +68,7 @@ def test_denoise_step_equals_the_heads_forward(name):
 
 @pytest.mark.parametrize("name", ["generic", "rigid3d"])
 @pytest.mark.parametrize("warm", [False, True])
-@pytest.mark.parametrize("spacing", ["trailing", "diffreg"])
+@pytest.mark.parametrize("spacing", ["trailing", "quadratic", "diffreg"])
 @pytest.mark.parametrize("chain", [("hard", "fresh"), ("soft", "ddim"), ("hard", "ddim")])
 def test_unrolled_sampler_equals_head_sample(name, warm, spacing, chain):
     x0_update, renoise = chain
