@@ -81,6 +81,17 @@ def test_cli_passes_the_3d_bench_set_options(monkeypatch):
     assert r3d.make_config(test_sets=seen["test_sets"]).test_sets == ("partial@180", "3dmatch")
 
 
+def test_cli_host_choices_are_the_hosts_own():
+    # the CLI lists them without importing the host module; they must not drift apart
+    from diffreg_plugin.bench.hosts.lepard import INPUT_FEATURES, POSITION_FRAMES
+
+    bench = next(a for a in cli.build_parser()._subparsers._group_actions[0].choices.values()
+                 if any("--host-features" in o.option_strings for o in a._actions))  # fmt: skip
+    choices = {o.dest: o.choices for o in bench._actions}
+    assert set(choices["host_features"]) == set(INPUT_FEATURES)
+    assert set(choices["host_frame"]) == set(POSITION_FRAMES)
+
+
 def test_pose_overlap_counts_source_points_landing_on_the_target():
     pts = np.random.default_rng(0).random((200, 3))
     eye, zero = np.eye(3), np.zeros(3)
