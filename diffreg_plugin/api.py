@@ -43,6 +43,9 @@ from diffreg_plugin.geometry import mutual_max_mask
 from diffreg_plugin.losses import matchability_loss
 from diffreg_plugin.registry import DENOISERS, LOSSES, PROJECTIONS, SCORERS
 
+COMBINE = ("best", "mean")
+"""What ``sample(num_samples=K > 1)`` returns: the scorer's pick, or the mean of the chains."""
+
 # True while sample() runs its own loop (its x_t needs no finiteness read per step).
 _SAMPLING: contextvars.ContextVar[bool] = contextvars.ContextVar("diffreg_sampling", default=False)
 
@@ -340,6 +343,12 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
     feature_dims: tuple[Optional[int], Optional[int]] = (None, None)
     """Expected widths (C0, C1) of ``cond.feats0/feats1``; None = any (set by subclasses)."""
 
+    @property
+    def needs_prior(self) -> bool:
+        """Whether every condition must carry ``prior`` (a head that reads the host's matrix);
+        False here."""
+        return False
+
     def check_condition(self, cond: MatchingCondition) -> None:
         """Raise a ValueError when ``cond`` does not fit this head (extend in subclasses).
 
@@ -347,6 +356,11 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         input fails clearly even when M or N is 0.
         """
         _require_condition(cond)
+        if self.needs_prior and cond.prior is None:
+            raise ValueError(
+                f"{type(self).__name__} reads the host's matching matrix: the condition needs "
+                "prior (B, M, N)"
+            )
         for name, feats, width in zip(("feats0", "feats1"), (cond.feats0, cond.feats1),
                                       self.feature_dims):  # fmt: skip
             if width is not None and feats.shape[-1] != width:
@@ -514,6 +528,7 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         renoise: Optional[str] = None,
         num_samples: int = 1,
         scorer: Optional[Any] = None,
+        combine: str = "best",
     ) -> SampleOutput:
         """Reverse diffusion from noise (or from ``init`` noised to ``start_t``) to a matrix.
 
@@ -543,6 +558,9 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
                 agreement of the K chains and their scores.
             scorer: a registered scorer name or a callable ``(matrix, cond, *, threshold)
                 -> (B,)``; default ``config.scorer`` with ``config.scorer_options``.
+            combine: what K > 1 chains return: "best" (the chain the scorer picks) or "mean"
+                (the mean of the K chains' estimates, a Monte Carlo posterior mean; no scorer
+                runs and ``scores`` is None).
 
         Returns:
             SampleOutput(matrix (B, M, N), timesteps (S,), trajectory or None, agreement and
@@ -559,6 +577,7 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
             raise ValueError(f"eta: must be 0 with renoise='fresh' (got {eta}); use renoise='ddim'")
         if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
             raise ValueError(f"num_samples: expected an int >= 1, got {num_samples!r}")
+        _check_choice("combine", combine, COMBINE)
         score_fn = self._resolve_scorer(scorer)
         _require_generator(generator)
         if init is not None:
@@ -584,10 +603,15 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         )  # fmt: skip
         if K == 1:
             return SampleOutput(matrix, timesteps, trajectory)
-        scores = score_fn(matrix, chains).reshape(B, K).to(matrix.dtype)
-        best = scores.argmax(dim=1) + torch.arange(B, device=matrix.device) * K
         hard = mutual_max_mask(matrix, chains.mask0, chains.mask1, cfg.x0_threshold)
         agreement = hard.to(matrix.dtype).reshape(B, K, M, N).mean(dim=1)
+        if combine == "mean":
+            if trajectory is not None:
+                trajectory = [step.reshape(B, K, M, N).mean(dim=1) for step in trajectory]
+            return SampleOutput(matrix.reshape(B, K, M, N).mean(dim=1), timesteps, trajectory,
+                                agreement)  # fmt: skip
+        scores = score_fn(matrix, chains).reshape(B, K).to(matrix.dtype)
+        best = scores.argmax(dim=1) + torch.arange(B, device=matrix.device) * K
         if trajectory is not None:
             trajectory = [step[best] for step in trajectory]
         return SampleOutput(matrix[best], timesteps, trajectory, agreement, scores)

@@ -4,8 +4,8 @@ A :class:`~diffreg_plugin.api.MatchingMatrixDenoiser` takes a :class:`MatchingCo
 dataclass that export formats cannot carry. The modules here take plain tensors instead and build
 the condition inside, so the traced program is exactly the eager one:
 
-- :class:`DenoiseStep`: one denoise step, ``(x_t, t, feats0, feats1, mask0, mask1[, pos0, pos1])
-  -> matrix (B, M, N)``, the same as ``head(x_t, t, cond).matrix``;
+- :class:`DenoiseStep`: one denoise step, ``(x_t, t, feats0, feats1, mask0, mask1[, pos0, pos1,
+  prior]) -> matrix (B, M, N)``, the same as ``head(x_t, t, cond).matrix``;
 - :class:`UnrolledSampler`: ``num_steps`` steps of the head's chain (eta = 0) with timesteps fixed
   at construction, from given noise (and, for a warm start, a given initial matrix); the same as
   ``head.sample(cond, num_steps, generator=g)`` when the noise is drawn from ``g`` with
@@ -62,6 +62,7 @@ _AXES = {
     "mask1": ("B", "N"),
     "pos0": ("B", "M"),
     "pos1": ("B", "N"),
+    "prior": ("B", "M", "N"),
 }
 
 
@@ -103,19 +104,21 @@ class DenoiseStep(nn.Module):
         mask1: Tensor,
         pos0: Optional[Tensor] = None,
         pos1: Optional[Tensor] = None,
+        prior: Optional[Tensor] = None,
     ) -> Union[Tensor, tuple[Tensor, Tensor]]:
-        """``head(x_t, t, cond)`` with ``cond = MatchingCondition(feats0, ..., pos1)``.
+        """``head(x_t, t, cond)`` with ``cond = MatchingCondition(feats0, ..., prior)``.
 
         Args:
             x_t: noisy matrix, (B, M, N). t: timesteps, (B,) int64.
             feats0: (B, M, C0). feats1: (B, N, C1). mask0: (B, M) bool. mask1: (B, N) bool.
             pos0: (B, M, D) or None. pos1: (B, N, D) or None.
+            prior: the host's matrix (B, M, N), for heads with ``needs_prior``; else None.
 
         Returns:
             matrix (B, M, N), or (matrix, logits) with ``return_logits``.
         """
         cond = MatchingCondition(
-            feats0, feats1, mask0, mask1, pos0=pos0, pos1=pos1, extras=self.extras
+            feats0, feats1, mask0, mask1, pos0=pos0, pos1=pos1, prior=prior, extras=self.extras
         )
         out = self.head(x_t, t, cond)
         return (out.matrix, out.logits) if self.return_logits else out.matrix
@@ -234,12 +237,14 @@ class UnrolledSampler(nn.Module):
         pos1: Optional[Tensor] = None,
         init: Optional[Tensor] = None,
         step_noise: Optional[Tensor] = None,
+        prior: Optional[Tensor] = None,
     ) -> Tensor:
         """The sampled matrix (B, M, N): the last step's E0 estimate.
 
         Args:
             noise: initial noise (B, M, N) (see :meth:`noise_inputs`).
-            feats0, feats1, mask0, mask1, pos0, pos1: the condition, as for :class:`DenoiseStep`.
+            feats0, feats1, mask0, mask1, pos0, pos1, prior: the condition, as for
+                :class:`DenoiseStep`.
             init: the warm-start matrix (B, M, N); required with ``warm_start``, else None.
             step_noise: (R, B, M, N) with R = :attr:`renoise_steps` > 0, else None.
         """
@@ -253,7 +258,7 @@ class UnrolledSampler(nn.Module):
                 "re-noising and None without (see noise_inputs)"
             )
         cond = MatchingCondition(
-            feats0, feats1, mask0, mask1, pos0=pos0, pos1=pos1, extras=self.extras
+            feats0, feats1, mask0, mask1, pos0=pos0, pos1=pos1, prior=prior, extras=self.extras
         )
         threshold = self.head.config.x0_threshold
         B = noise.shape[0]
@@ -336,6 +341,8 @@ def example_inputs(
     inputs.update(feats0=randn(B, M, c0), feats1=randn(B, N, c1), mask0=mask0, mask1=mask1)
     if positions:
         inputs.update(pos0=randn(B, M, 3), pos1=randn(B, N, 3))
+    if head.needs_prior:
+        inputs["prior"] = torch.rand(B, M, N, generator=g, dtype=dtype).to(device)
     if sampler and warm_start:
         inputs["init"] = torch.rand(B, M, N, generator=g, dtype=dtype).to(device)
     if sampler and renoise_steps:

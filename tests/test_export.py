@@ -34,8 +34,9 @@ def inputs(head, B, M, N, seed=0, **kwargs):
 
 
 def condition(i: dict) -> MatchingCondition:
+    feats, masks = (i["feats0"], i["feats1"]), (i["mask0"], i["mask1"])
     return MatchingCondition(
-        i["feats0"], i["feats1"], i["mask0"], i["mask1"], pos0=i.get("pos0"), pos1=i.get("pos1")
+        *feats, *masks, pos0=i.get("pos0"), pos1=i.get("pos1"), prior=i.get("prior")
     )
 
 
@@ -121,6 +122,22 @@ def test_eager_value_checks_still_run():
         X.DenoiseStep(head)(**dict(i, t=torch.tensor([0, 5000])))
     assert _key_mask(torch.ones(2, 3, dtype=torch.bool)) is None  # the fast path
     assert _key_mask(torch.tensor([[True, False]])).shape == (1, 1, 1, 2)
+
+
+def test_a_head_that_reads_the_prior_takes_it_as_an_input():
+    head = make_head(prior_skip=True)
+    i = inputs(head, 2, 6, 5)
+    assert i["prior"].shape == (2, 6, 5)
+    with torch.no_grad():
+        assert torch.equal(X.DenoiseStep(head)(**i), head(i["x_t"], i["t"], condition(i)).matrix)
+    sampler = X.UnrolledSampler(head, 2, warm_start=True)
+    i = with_noise(sampler, inputs(head, 2, 6, 5, sampler=True, warm_start=True), seed=3)
+    with torch.no_grad():
+        assert torch.equal(sampler(**i), reference_sample(head, i, 2, seed=3).matrix)
+    step_inputs = inputs(head, 2, 6, 5)
+    del step_inputs["prior"]
+    with pytest.raises(ValueError, match="needs prior"):
+        X.DenoiseStep(head)(**step_inputs)
 
 
 # ----- torch.export ------------------------------------------------------------------------------

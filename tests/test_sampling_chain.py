@@ -347,3 +347,20 @@ def test_spacing_is_checked_with_the_config_and_defaults_per_head():
     head = small_head(spacing="quadratic")
     out = head.sample(make_cond(), 4, return_trajectory=True)
     assert out.timesteps.tolist() == [999, 561, 249, 61] and len(out.trajectory) == 4
+
+
+def test_mean_of_chains_is_the_average_of_the_k_estimates():
+    torch.manual_seed(0)
+    head = drp.create_denoiser("generic", feat_dim=8, d_model=16, n_layers=2, n_heads=2).eval()
+    cond = head.example_condition(2)
+    picked = head.sample(cond, 2, num_samples=3, generator=torch.Generator().manual_seed(4),
+                         return_trajectory=True)  # fmt: skip
+    mean = head.sample(cond, 2, num_samples=3, generator=torch.Generator().manual_seed(4),
+                       combine="mean", return_trajectory=True)  # fmt: skip
+    chains = head.repeat_condition(cond, 3)
+    single = head.sample(chains, 2, generator=torch.Generator().manual_seed(4))
+    torch.testing.assert_close(mean.matrix, single.matrix.reshape(2, 3, 6, 5).mean(1))
+    assert torch.equal(mean.agreement, picked.agreement) and mean.scores is None
+    torch.testing.assert_close(mean.trajectory[-1], mean.matrix)
+    with pytest.raises(ValueError, match="combine"):
+        head.sample(cond, 1, num_samples=2, combine="median")

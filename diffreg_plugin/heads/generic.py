@@ -6,6 +6,7 @@ import dataclasses
 import math
 from typing import Any, ClassVar, Mapping, Optional
 
+import torch
 from torch import Tensor, nn
 
 from diffreg_plugin.api import DenoiserConfig, MatchingCondition, MatchingMatrixDenoiser, Tokens
@@ -90,15 +91,27 @@ class GenericConfig(DenoiserConfig):
 
     feat_dim: width C0 of ``cond.feats0`` (and of ``cond.feats1`` unless feat_dim1 is set).
     feat_dim1: width C1 of ``cond.feats1`` when the two sides differ.
+    prior_skip: add ``w_t * log(cond.prior)`` to the logits, so the head starts from the host's
+        own assignment and learns corrections to it (a residual on the host); ``w_t`` is a
+        learnable weight for each of ``prior_skip_bins`` equal bins of the timestep (init 1:
+        the host's answer wherever the noisy matrix says nothing). Every condition must then
+        carry ``prior``.
+    prior_skip_bins: number of timestep bins of ``w_t``.
+    prior_floor: the prior is clamped to this before its log (an exact 0 stays finite).
     """
 
     feat_dim: int = 64
     feat_dim1: Optional[int] = None
+    prior_skip: bool = False
+    prior_skip_bins: int = 10
+    prior_floor: float = 1e-6
 
     BOUNDS: ClassVar[Mapping[str, tuple]] = {
         **DenoiserConfig.BOUNDS,
         "feat_dim": (1, None),
         "feat_dim1": (1, None),
+        "prior_skip_bins": (1, None),
+        "prior_floor": ("> 0", 1.0),
     }
 
 
@@ -111,7 +124,8 @@ class GenericDenoiser(MatchingMatrixDenoiser):
     codes that every attention layer applies to q and k), plus an optional timestep embedding.
     transformer: ``n_layers`` alternating self/cross layers. logits: ``<W0 f0, W1 f1> / sqrt(d)``
     with bias-free projections (a bias only adds row/column constants, which the projections
-    cancel). project: the configured projection (Sinkhorn by default).
+    cancel), plus ``w_t * log(prior)`` with ``prior_skip``. project: the configured projection
+    (Sinkhorn by default).
     """
 
     config_class = GenericConfig
@@ -131,6 +145,27 @@ class GenericDenoiser(MatchingMatrixDenoiser):
         self.attention = InterleavedTransformer(d, cfg.n_heads, cfg.n_layers)
         self.out0 = nn.Linear(d, d, bias=False)
         self.out1 = nn.Linear(d, d, bias=False)
+        # only with prior_skip, so checkpoints without it load unchanged
+        self.prior_weight = (
+            nn.Parameter(torch.ones(cfg.prior_skip_bins)) if cfg.prior_skip else None
+        )
+
+    @property
+    def needs_prior(self) -> bool:
+        """True with ``prior_skip``."""
+        return self.prior_weight is not None
+
+    def example_condition(
+        self, batch: int = 2, *, generator: Optional[torch.Generator] = None
+    ) -> MatchingCondition:
+        """The API's example, with a random row-stochastic ``prior`` when the head reads one."""
+        cond = super().example_condition(batch, generator=generator)
+        if not self.needs_prior:
+            return cond
+        g = generator if generator is not None else torch.Generator().manual_seed(1)
+        B, M, N = cond.shape
+        logits = torch.randn(B, M, N, generator=g, dtype=cond.dtype).to(cond.device)
+        return dataclasses.replace(cond, prior=logits.softmax(-1))
 
     def embedding_defaults(self) -> dict:
         """Head-wide options handed to the embedding when it accepts them (none here)."""
@@ -162,3 +197,12 @@ class GenericDenoiser(MatchingMatrixDenoiser):
         """``<W0 f0, W1 f1> / sqrt(d)``, (B, M, N)."""
         f0, f1 = self.out0(tokens.tok0), self.out1(tokens.tok1)
         return (f0 @ f1.transpose(1, 2)) / math.sqrt(self.config.d_model)
+
+    def logit_offset(self, x_t: Tensor, t: Tensor, cond: MatchingCondition) -> Optional[Tensor]:
+        """With ``prior_skip``: ``w_t * log(max(prior, prior_floor))`` (B, M, N) at ``t`` (B,)."""
+        if self.prior_weight is None:
+            return None
+        bins = self.prior_weight.shape[0]
+        index = (t * bins).div(self.config.num_timesteps, rounding_mode="floor").clamp(0, bins - 1)
+        log_prior = cond.prior.clamp_min(self.config.prior_floor).log().to(x_t.dtype)
+        return log_prior * self.prior_weight[index].to(log_prior.dtype)[:, None, None]
