@@ -294,6 +294,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="lightglue: continue the head's training from OUT/lightglue_head_train.pt",
     )
+    task.add_argument(
+        "--no-prior-skip",
+        action="store_true",
+        help="lightglue: a head that re-derives the assignment from the descriptors alone "
+        "(default: it adds a learnt multiple of log(LightGlue's assignment) to its logits)",
+    )
     task.add_argument("--no-progress", action="store_true", help="no progress bars")
     task.add_argument(
         "--save-models",

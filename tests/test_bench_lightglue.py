@@ -46,10 +46,32 @@ def test_cache_is_written_once_and_keyed_by_its_settings(tmp_path, random_host):
     assert item["desc0"].dtype == torch.float16 and item["pos0"].shape == (M, 2)
     assert item["gt"].shape == (M,) and item["gt"].dtype == torch.int64
     assert (item["pos0"].abs() <= 1).all()  # LightGlue's normalised keypoints
+    assert item["log_prior"].dtype == torch.float16
+    assert item["log_prior"].shape == (M, item["desc1"].shape[0])
+    assert (item["log_prior"] <= 0).all() and item["log_prior"].isfinite().all()
     again = L.build_cache(cfg, tmp_path, None, None, progress=False)  # read, no host needed
     assert torch.equal(again[1]["desc1"], items[1]["desc1"])
+    fewer = L.build_cache(cfg.replace(train_pairs=1), tmp_path, None, None, progress=False)
+    assert len(fewer) == 1 and torch.equal(fewer[0]["log_prior"], item["log_prior"])
+    more = L.build_cache(cfg.replace(train_pairs=3), tmp_path, extractor, matcher, progress=False)
+    assert len(more) == 3 and len(list(tmp_path.glob("lightglue_*.pt"))) == 1  # grown in place
+    assert torch.equal(more[1]["desc0"], items[1]["desc0"])
     L.build_cache(cfg.replace(gt_px=2.0), tmp_path, extractor, matcher, progress=False)
     assert len(list(tmp_path.glob("lightglue_*.pt"))) == 2
+
+
+def test_cached_prior_is_the_hosts_assignment(random_host):
+    cfg, extractor, matcher = random_host
+    pair = L._pairs(cfg, "train", 1, cfg.seed)[0]
+    k0, d0 = L.detect(extractor, pair["image0"], cfg.max_keypoints)
+    k1, d1 = L.detect(extractor, pair["image1"], cfg.max_keypoints)
+    size_wh = torch.tensor([cfg.size[1], cfg.size[0]], dtype=torch.float32)
+    with torch.no_grad():
+        scores = matcher(L.lightglue_data(k0, d0, k1, d1, size_wh))["log_assignment"][0]
+    item = L.build_cache(cfg.replace(train_pairs=1), None, extractor, matcher, progress=False)[0]
+    cond, _ = L.collate_conditions([item])
+    M, N = len(k0), len(k1)
+    torch.testing.assert_close(cond.prior[0], scores[:M, :N].exp(), atol=2e-3, rtol=1e-2)
 
 
 def test_collate_pads_with_masks():
@@ -57,10 +79,14 @@ def test_collate_pads_with_masks():
         gt = torch.full((m,), -1)
         gt[0] = n - 1
         return {"desc0": torch.randn(m, 8).half(), "desc1": torch.randn(n, 8).half(),
-                "pos0": torch.rand(m, 2), "pos1": torch.rand(n, 2), "gt": gt}  # fmt: skip
+                "pos0": torch.rand(m, 2), "pos1": torch.rand(n, 2), "gt": gt,
+                "log_prior": torch.full((m, n), -1.0).half()}  # fmt: skip
 
     cond, target = L.collate_conditions([item(3, 5), item(4, 2)])
     assert cond.shape == (2, 4, 5) and target.shape == (2, 4, 5)
+    prior = torch.zeros(2, 4, 5)
+    prior[0, :3, :5] = prior[1, :4, :2] = math.exp(-1.0)  # the host's assignment, 0 on padding
+    torch.testing.assert_close(cond.prior, prior, atol=1e-3, rtol=1e-3)
     assert cond.mask0.tolist() == [[True, True, True, False], [True] * 4]
     assert cond.mask1[1].tolist() == [True, True, False, False, False]
     assert target[0, 0, 4] == 1 and target[1, 0, 1] == 1 and target.sum() == 2
@@ -100,6 +126,13 @@ def test_quick_run_random_host_writes_results(tmp_path):
     assert load_head(tmp_path / "lightglue_head_quick.pt").config.feat_dim == 256  # descriptor_dim
     table = L.format_table(result)
     assert "ΔAUC@5" in table and "ALIKED + LightGlue alone" in table
+
+
+def test_cli_refuses_several_seeds_before_any_work(tmp_path, capsys):
+    assert cli.main(["bench", "lightglue", "--quick", "--seeds", "0", "1", "--out",
+                     str(tmp_path / "o")]) == 2  # fmt: skip
+    assert "--seeds: bench lightglue takes one seed per run" in capsys.readouterr().err
+    assert not (tmp_path / "o" / "cache").exists()
 
 
 def test_aliked_row_skipped_without_kornia_class_or_weights(monkeypatch):

@@ -110,6 +110,9 @@ class LightGlueBenchConfig(Config):
     train_pairs, test_pairs: homography pairs (training photos / test photos).
     iterations, batch_size, lr, warmup, checkpoint_every: the head's training.
     d_model, n_layers, n_heads: the head (``generic``, Sinkhorn with a dustbin).
+    prior_skip: the head adds its learnt multiple of log(LightGlue's assignment) to its logits
+        (a residual on the host, ``GenericConfig.prior_skip``); False: it re-derives the
+        assignment from the descriptors alone.
     steps: sampling steps of the "stepsk" row; warm_t, warm_steps: the warm start.
     ransac_px: RANSAC inlier threshold. seed: data, head init and batch order.
     aliked_row: also evaluate the reference row ALIKED (aliked-n16) + its LightGlue, alone.
@@ -131,6 +134,7 @@ class LightGlueBenchConfig(Config):
     d_model: int = 128
     n_layers: int = 4
     n_heads: int = 4
+    prior_skip: bool = True
     steps: int = 4
     warm_t: int = 200
     warm_steps: int = 2
@@ -222,7 +226,7 @@ def build_head(cfg: LightGlueBenchConfig, feat_dim: int) -> MatchingMatrixDenois
     return create_denoiser(
         "generic", feat_dim=feat_dim, d_model=cfg.d_model, n_layers=cfg.n_layers,
         n_heads=cfg.n_heads, dustbin=True, embedding_options={"use_positions": True},
-        warm_start_t=cfg.warm_t,
+        warm_start_t=cfg.warm_t, prior_skip=cfg.prior_skip,
     )  # fmt: skip
 
 
@@ -272,10 +276,16 @@ def tap_condition(matcher: nn.Module, data: dict) -> MatchingCondition:
 
 
 # ----- the cache of training conditions -----------------------------------------------------------
+CACHE_FORMAT = 2
+"""Version of the cached items (2: with the host's log assignment ``log_prior``)."""
+
+
 def _cache_key(cfg: LightGlueBenchConfig) -> str:
-    keys = ("features", "pretrained", "size", "base_side", "max_keypoints", "gt_px",
-            "train_pairs", "seed")  # fmt: skip
-    text = json.dumps({k: jsonable(getattr(cfg, k)) for k in keys}, sort_keys=True)
+    """Names the cache by what determines its items; not ``train_pairs``: item k depends only
+    on (seed, k), so one file serves every count up to its length and grows on demand."""
+    keys = ("features", "pretrained", "size", "base_side", "max_keypoints", "gt_px", "seed")
+    text = json.dumps({k: jsonable(getattr(cfg, k)) for k in keys} | {"format": CACHE_FORMAT},
+                      sort_keys=True)  # fmt: skip
     return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
@@ -288,26 +298,35 @@ def build_cache(
     cfg: LightGlueBenchConfig, cache_dir: Optional[Path], extractor: nn.Module,
     matcher: nn.Module, progress: bool = True,
 ) -> List[Dict[str, Tensor]]:  # fmt: skip
-    """The conditions and ground truth of the training pairs, from ``cache_dir`` when present.
+    """The conditions and ground truth of the first ``cfg.train_pairs`` training pairs.
 
-    Each item: ``desc0`` (M, D) and ``desc1`` (N, D) float16, ``pos0`` (M, 2), ``pos1``
-    (N, 2) float32, ``gt`` (M,) int64 partner indices (-1 none).
+    Items already in ``cache_dir`` are reused; missing ones are computed and the file is
+    rewritten with all of them (so a larger ``train_pairs`` extends the cache, and a smaller
+    one reads its first items). Each item: ``desc0`` (M, D) and ``desc1`` (N, D) float16,
+    ``pos0`` (M, 2), ``pos1`` (N, 2) float32, ``log_prior`` (M, N) float16 (the log of the
+    host's assignment without its dustbin, floored at float32's smallest normal number),
+    ``gt`` (M,) int64 partner indices (-1 none).
     """
     path = None if cache_dir is None else Path(cache_dir) / f"lightglue_{_cache_key(cfg)}.pt"
+    items: List[Dict[str, Tensor]] = []
     if path is not None and path.is_file():
-        return torch.load(path, map_location="cpu", weights_only=True)
+        items = torch.load(path, map_location="cpu", weights_only=True)
+        if len(items) >= cfg.train_pairs:
+            return items[: cfg.train_pairs]
     pairs = _pairs(cfg, "train", cfg.train_pairs, cfg.seed)
     size_wh = torch.tensor([cfg.size[1], cfg.size[0]], dtype=torch.float32)
-    items = []
-    bar = Progress(len(pairs), "lightglue: cache training conditions", progress)
-    for pair in pairs:
+    bar = Progress(len(pairs) - len(items), "lightglue: cache training conditions", progress)
+    for k in range(len(items), len(pairs)):
+        pair = pairs[k]
         k0, d0 = detect(extractor, pair["image0"], cfg.max_keypoints)
         k1, d1 = detect(extractor, pair["image1"], cfg.max_keypoints)
         cond = tap_condition(matcher, lightglue_data(k0, d0, k1, d1, size_wh))
         gt = gt_matches_from_homography(k0[None], k1[None], pair["H_0to1"], cfg.gt_px)[0]
+        tiny = torch.finfo(torch.float32).tiny
         items.append({
             "desc0": cond.feats0[0].half(), "desc1": cond.feats1[0].half(),
-            "pos0": cond.pos0[0].float(), "pos1": cond.pos1[0].float(), "gt": gt,
+            "pos0": cond.pos0[0].float(), "pos1": cond.pos1[0].float(),
+            "log_prior": cond.prior[0].float().clamp_min(tiny).log().half(), "gt": gt,
         })  # fmt: skip
         bar.update()
     bar.close()
@@ -318,7 +337,8 @@ def build_cache(
 
 
 def collate_conditions(items: Sequence[Dict[str, Tensor]]) -> Tuple[MatchingCondition, Tensor]:
-    """Cached items as one padded batch: the condition (with masks) and the target (B, M, N)."""
+    """Cached items as one padded batch: the condition (with masks and the host's assignment as
+    ``prior``, 0 on padding) and the target (B, M, N)."""
     M = max(it["desc0"].shape[0] for it in items)
     N = max(it["desc1"].shape[0] for it in items)
 
@@ -334,9 +354,15 @@ def collate_conditions(items: Sequence[Dict[str, Tensor]]) -> Tuple[MatchingCond
     pos1 = torch.stack([pad(it["pos1"], N) for it in items])
     mask0 = torch.stack([mask(it["desc0"].shape[0], M) for it in items])
     mask1 = torch.stack([mask(it["desc1"].shape[0], N) for it in items])
+    prior = torch.stack([
+        torch.nn.functional.pad(it["log_prior"].float().exp(),
+                                (0, N - it["log_prior"].shape[1], 0, M - it["log_prior"].shape[0]))
+        for it in items
+    ])  # fmt: skip
     gt = torch.stack([torch.nn.functional.pad(it["gt"], (0, M - it["gt"].shape[0]), value=-1)
                       for it in items])  # fmt: skip
-    cond = MatchingCondition(feats0, feats1, mask0=mask0, mask1=mask1, pos0=pos0, pos1=pos1)
+    cond = MatchingCondition(feats0, feats1, mask0=mask0, mask1=mask1, pos0=pos0, pos1=pos1,
+                             prior=prior)  # fmt: skip
     return cond, gt_assignment(gt, N)
 
 
@@ -654,9 +680,15 @@ def run(
 
 def main(args: Any) -> int:
     """``diffreg bench lightglue`` (options parsed by the CLI)."""
+    if args.seeds and len(args.seeds) > 1:
+        raise ValueError(
+            f"--seeds: bench lightglue takes one seed per run (its data, head and cache depend "
+            f"on it), got {args.seeds}; run one --out folder per seed"
+        )
     run(quick=args.quick, out=Path(args.out), cache_dir=getattr(args, "cache", None),
         resume=getattr(args, "resume", False), progress=not getattr(args, "no_progress", False),
         iterations=args.iterations, test_pairs=args.test_pairs,
         train_pairs=getattr(args, "train_pairs", None),
+        prior_skip=False if getattr(args, "no_prior_skip", False) else None,
         seed=(args.seeds or [None])[0])  # fmt: skip
     return 0
