@@ -63,19 +63,20 @@ def test_prior_weight_trains_and_round_trips(tmp_path):
     assert again.needs_prior and torch.equal(again.prior_weight, head.prior_weight)
 
 
-def test_head_follows_a_confident_prior_at_init():
-    """With the head's own logits zeroed, Sinkhorn of log(prior) returns the prior's matches."""
+def test_an_untrained_head_is_the_projection_of_the_log_prior():
     head = make_head().eval()
-    with torch.no_grad():
-        head.out0.weight.zero_()
+    assert not head.out1.weight.any()  # the residual starts at 0
     cond = head.example_condition(1)
     prior = torch.full((1, 6, 5), 1e-4)
     partners = torch.tensor([3, 0, 4, 1, 2])
     prior[0, torch.arange(5), partners] = 0.99  # row 5 unmatched
     cond = dataclasses.replace(cond, prior=prior, mask0=torch.ones(1, 6, dtype=torch.bool))
-    out = head.sample(cond, 2, generator=torch.Generator().manual_seed(0))
-    assert out.matrix[0, :5].argmax(-1).tolist() == partners.tolist()
-    assert out.matrix[0, 5].sum() < 0.5
+    x_t, t = torch.randn(1, 6, 5), torch.tensor([500])
+    with torch.no_grad():
+        out = head(x_t, t, cond)
+    torch.testing.assert_close(out.logits, prior.clamp_min(1e-6).log())
+    sample = head.sample(cond, 2, generator=torch.Generator().manual_seed(0))
+    assert sample.matrix[0, :5].argmax(-1).tolist() == partners.tolist()
 
 
 def test_chains_carry_the_prior():

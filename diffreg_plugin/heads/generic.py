@@ -93,9 +93,9 @@ class GenericConfig(DenoiserConfig):
     feat_dim1: width C1 of ``cond.feats1`` when the two sides differ.
     prior_skip: add ``w_t * log(cond.prior)`` to the logits, so the head starts from the host's
         own assignment and learns corrections to it (a residual on the host); ``w_t`` is a
-        learnable weight for each of ``prior_skip_bins`` equal bins of the timestep (init 1:
-        the host's answer wherever the noisy matrix says nothing). Every condition must then
-        carry ``prior``.
+        learnable weight for each of ``prior_skip_bins`` equal bins of the timestep (init 1),
+        and the head's own logits start at 0 (``out1`` zero-initialised), so an untrained head
+        returns the projection of ``log(prior)``. Every condition must then carry ``prior``.
     prior_skip_bins: number of timestep bins of ``w_t``.
     prior_floor: the prior is clamped to this before its log (an exact 0 stays finite).
     """
@@ -149,6 +149,8 @@ class GenericDenoiser(MatchingMatrixDenoiser):
         self.prior_weight = (
             nn.Parameter(torch.ones(cfg.prior_skip_bins)) if cfg.prior_skip else None
         )
+        if cfg.prior_skip:  # a residual: the head's own logits start at 0 (out0 still learns
+            nn.init.zeros_(self.out1.weight)  # through out1's gradient), so it starts as the host
 
     @property
     def needs_prior(self) -> bool:
