@@ -57,7 +57,7 @@ def main() -> None:
 
     head = drp.create_denoiser(
         "generic", feat_dim=matcher.conf.descriptor_dim, d_model=32, n_layers=2, dustbin=True,
-        embedding_options={"use_positions": True},
+        embedding_options={"use_positions": True}, prior_skip=True,  # a residual on LightGlue
     )  # fmt: skip
     drp.wrap(matcher, "lightglue", head, eval_mode="replace", num_steps=2)
     optimizer = torch.optim.AdamW(head.parameters(), lr=1e-3)
