@@ -149,8 +149,10 @@ class GenericDenoiser(MatchingMatrixDenoiser):
         self.prior_weight = (
             nn.Parameter(torch.ones(cfg.prior_skip_bins)) if cfg.prior_skip else None
         )
-        if cfg.prior_skip:  # a residual: the head's own logits start at 0 (out0 still learns
-            nn.init.zeros_(self.out1.weight)  # through out1's gradient), so it starts as the host
+        if cfg.prior_skip:
+            # a residual: the head's own logits start at 0, so an untrained head is the host
+            # (out0 still learns, through out1's gradient)
+            nn.init.zeros_(self.out1.weight)
 
     @property
     def needs_prior(self) -> bool:

@@ -315,6 +315,7 @@ def build_cache(
             return items[: cfg.train_pairs]
     pairs = _pairs(cfg, "train", cfg.train_pairs, cfg.seed)
     size_wh = torch.tensor([cfg.size[1], cfg.size[0]], dtype=torch.float32)
+    tiny = torch.finfo(torch.float32).tiny
     bar = Progress(len(pairs) - len(items), "lightglue: cache training conditions", progress)
     for k in range(len(items), len(pairs)):
         pair = pairs[k]
@@ -322,7 +323,6 @@ def build_cache(
         k1, d1 = detect(extractor, pair["image1"], cfg.max_keypoints)
         cond = tap_condition(matcher, lightglue_data(k0, d0, k1, d1, size_wh))
         gt = gt_matches_from_homography(k0[None], k1[None], pair["H_0to1"], cfg.gt_px)[0]
-        tiny = torch.finfo(torch.float32).tiny
         items.append({
             "desc0": cond.feats0[0].half(), "desc1": cond.feats1[0].half(),
             "pos0": cond.pos0[0].float(), "pos1": cond.pos1[0].float(),
