@@ -135,6 +135,15 @@ def test_cli_refuses_several_seeds_before_any_work(tmp_path, capsys):
     assert not (tmp_path / "o" / "cache").exists()
 
 
+def test_cli_no_prior_skip_reaches_the_config(tmp_path, monkeypatch):
+    seen = {}
+    monkeypatch.setattr(L, "run", lambda **kwargs: seen.update(kwargs))
+    args = ["bench", "lightglue", "--quick", "--out", str(tmp_path)]
+    assert cli.main(args) == 0 and seen["prior_skip"] is None  # None: the config's default
+    assert L.make_config(quick=True, prior_skip=seen["prior_skip"]).prior_skip
+    assert cli.main([*args, "--no-prior-skip"]) == 0 and seen["prior_skip"] is False
+
+
 def test_aliked_row_skipped_without_kornia_class_or_weights(monkeypatch):
     import kornia.feature
 
