@@ -37,7 +37,9 @@ def test_a_zero_prior_stays_finite_and_floored():
     cond = dataclasses.replace(cond, prior=torch.zeros_like(cond.prior))
     with torch.no_grad():
         out = head(torch.randn(1, 6, 5), torch.tensor([10]), cond)
-    assert out.matrix.isfinite().all() and out.logits.isfinite().all()
+    assert out.matrix.isfinite().all()
+    floor = torch.tensor(head.config.prior_floor).log()  # the head's own logits are still 0
+    torch.testing.assert_close(out.logits, floor.expand(1, 6, 5))
 
 
 def test_condition_without_prior_is_refused_by_name():
