@@ -36,6 +36,7 @@ from diffreg_plugin.diffusion import (
     X0_UPDATES,
     DDIMSampler,
     NoiseSchedule,
+    inject_wrong_matches,
     q_sample,
     sample_noise,
 )
@@ -223,6 +224,12 @@ class DenoiserConfig(Config):
     self_condition: share of training items whose noisy input is built from the head's own
         hard estimate (a first pass without gradient at a noisier timestep) instead of the
         ground truth; the target stays the ground truth. 0 = off.
+    wrong_match_share: share of training items whose clean input gets wrong matches
+        (:func:`~diffreg_plugin.diffusion.inject_wrong_matches`) before it is noised, the
+        target staying the ground truth: a sampling step's input is an estimate with outliers,
+        while noised ground truth implies the right warp at every t. 0 = off.
+    wrong_match_ratio: the largest share of wrong matches in such an input; each item's share
+        is drawn uniformly from [0, wrong_match_ratio).
     scorer / scorer_options: the registered hypothesis scorer (``SCORERS``) that picks the
         best of ``num_samples`` chains in ``sample``.
     """
@@ -252,6 +259,8 @@ class DenoiserConfig(Config):
     x0_threshold: float = 0.1
     renoise: str = "fresh"
     self_condition: float = 0.0
+    wrong_match_share: float = 0.0
+    wrong_match_ratio: float = 0.9
     matchability_weight: float = 0.0
     scorer: str = "confidence"
     scorer_options: Mapping[str, Any] = dataclasses.field(default_factory=dict)
@@ -273,6 +282,8 @@ class DenoiserConfig(Config):
         _check_choice("spacing", self.spacing, SPACINGS)
         _check_unit("x0_threshold", self.x0_threshold, closed=False)
         _check_unit("self_condition", self.self_condition, closed=True)
+        _check_unit("wrong_match_share", self.wrong_match_share, closed=True)
+        _check_unit("wrong_match_ratio", self.wrong_match_ratio, closed=False)
         w = self.matchability_weight
         if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0 <= w < float("inf"):
             raise ValueError(f"matchability_weight: expected a finite number >= 0, got {w!r}")
@@ -465,8 +476,10 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
                 (p.sum() * 0.0 for p in self.parameters()), torch.zeros((), device=x0.device)
             )
             return LossOutput(zero, x0, t)
+        x_in = self._with_wrong_matches(self._self_conditioned(x0, t, cond, generator), cond,
+                                        generator)  # fmt: skip
         x_t = q_sample(
-            self._self_conditioned(x0, t, cond, generator), t, self.config.noise,
+            x_in, t, self.config.noise,
             schedule=self.schedule, generator=generator, rigid_eta=self.config.rigid_eta,
         ).x_t  # fmt: skip
         out = self(x_t, t, cond)
@@ -506,6 +519,21 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
             own = self(x_hi, t_hi, cond).matrix
             hard = mutual_max_mask(own, cond.mask0, cond.mask1, self.config.x0_threshold)
         return torch.where(pick[:, None, None], hard.to(x0.dtype), x0)
+
+    def _with_wrong_matches(
+        self, x0: Tensor, cond: MatchingCondition, generator: Optional[torch.Generator]
+    ) -> Tensor:
+        """``x0`` with wrong matches injected into a ``wrong_match_share`` of the items."""
+        share = self.config.wrong_match_share
+        if share <= 0:
+            return x0
+        where = generator.device if generator is not None else x0.device
+        B = x0.shape[0]
+        pick = torch.rand(B, generator=generator, device=where).to(x0.device) < share
+        ratio = torch.rand(B, generator=generator, device=where, dtype=torch.float64)
+        ratio = (ratio * self.config.wrong_match_ratio).to(x0.device)
+        wrong = inject_wrong_matches(x0, cond.mask0, cond.mask1, ratio, generator=generator)
+        return torch.where(pick[:, None, None], wrong, x0)
 
     def _loss_kwargs(self) -> dict:
         if self.config.loss == "focal":

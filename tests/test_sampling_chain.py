@@ -10,7 +10,7 @@ import torch
 
 import diffreg_plugin as drp
 from diffreg_plugin.api import MatchingCondition, create_denoiser
-from diffreg_plugin.diffusion import DDIMSampler, NoiseSchedule, q_sample
+from diffreg_plugin.diffusion import DDIMSampler, NoiseSchedule, inject_wrong_matches, q_sample
 from diffreg_plugin.heads.points3d import Deformable3DConfig
 from diffreg_plugin.hypotheses import isometry_score, rigid_inlier_score
 
@@ -73,6 +73,8 @@ class Recorder:
         ({"x0_threshold": -0.1}, "x0_threshold"),
         ({"self_condition": 1.5}, "self_condition"),
         ({"self_condition": True}, "self_condition"),
+        ({"wrong_match_share": 1.5}, "wrong_match_share"),
+        ({"wrong_match_ratio": 1.0}, "wrong_match_ratio"),
     ],
 )
 def test_chain_options_are_validated(overrides, match):
@@ -200,6 +202,62 @@ def test_self_conditioning_off_leaves_the_random_stream_alone():
     t = torch.randint(0, 1000, (2,), generator=h)
     drp.sample_noise((2, 6, 5), generator=h)
     assert torch.equal(torch.rand(3, generator=g), torch.rand(3, generator=h)) and t.numel()
+
+
+# ----- wrong matches in the training inputs -------------------------------------------------------
+def _wrong_share(out, gt):
+    total = out.sum((1, 2))
+    return (total - (out * gt).sum((1, 2))) / total
+
+
+def test_injected_wrong_matches_reach_about_the_asked_share_and_stay_a_partial_permutation():
+    B, M, N = 32, 96, 80
+    gt = torch.zeros(B, M, N)
+    gt[:, torch.arange(30), torch.arange(30) * 2] = 1.0  # 30 matches an item
+    mask0 = torch.ones(B, M, dtype=torch.bool)
+    mask1 = torch.ones(B, N, dtype=torch.bool)
+    mask1[:, -10:] = False
+    before = gt.clone()
+    g = torch.Generator().manual_seed(0)
+    assert torch.equal(inject_wrong_matches(gt, mask0, mask1, torch.zeros(B), generator=g), gt)
+    for ratio in (0.3, 0.8):
+        out = inject_wrong_matches(gt, mask0, mask1, torch.full((B,), ratio), generator=g)
+        share = float(_wrong_share(out, gt).mean())
+        assert ratio - 0.12 < share <= ratio + 0.02, (ratio, share)
+        assert out.sum(1).max() <= 1 and out.sum(2).max() <= 1  # one 1 per row and column
+        assert not out[:, :, -10:].any()  # no match in an invalid column
+    assert torch.equal(gt, before)  # the caller's matrix is left alone
+
+
+def test_injection_leaves_items_without_matches_and_empty_inputs_alone():
+    gt = permutation(2, 6, 5)
+    gt[1] = 0.0
+    masks = torch.ones(2, 6, dtype=torch.bool), torch.ones(2, 5, dtype=torch.bool)
+    g = torch.Generator().manual_seed(0)
+    out = inject_wrong_matches(gt, *masks, torch.full((2,), 0.9), generator=g)
+    assert torch.equal(out[1], gt[1])
+    empty = inject_wrong_matches(torch.zeros(2, 0, 5), masks[0][:, :0], masks[1],
+                                 torch.full((2,), 0.5))  # fmt: skip
+    assert empty.shape == (2, 0, 5)
+    with pytest.raises(ValueError, match="ratio"):
+        inject_wrong_matches(gt, *masks, torch.full((3,), 0.5))
+
+
+def test_wrong_match_share_changes_the_input_not_the_target():
+    cond, gt = make_cond(M=12, N=12), permutation(2, 12, 12)
+    t = torch.full((2,), 50)
+    seen = {}
+    for share in (0.0, 1.0):
+        head = small_head(wrong_match_share=share, wrong_match_ratio=0.9).train()
+        with Recorder(head, lambda m, c: m) as rec:
+            out = head.training_loss(cond, gt, t=t, generator=torch.Generator().manual_seed(1))
+        seen[share] = rec.inputs[0][0]
+        assert torch.isfinite(out.loss)
+    assert not torch.equal(seen[0.0], seen[1.0])  # same draws, but wrong matches went in
+    off = small_head().train()
+    with Recorder(off, lambda m, c: m) as rec:
+        off.training_loss(cond, gt, t=t, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(rec.inputs[0][0], seen[0.0])  # share 0 draws nothing extra
 
 
 # ----- multi-hypothesis sampling -----------------------------------------------------------------

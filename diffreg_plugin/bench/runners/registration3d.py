@@ -178,8 +178,9 @@ class Registration3DConfig(Config):
     to a rotation of either cloud, see :class:`LepardHostConfig`). host_features: its
     ``input_features`` ("ppf"; "fpfh" adds FPFH descriptors, needs open3d).
     head_layers: attention layers of the head. match_radius: coarse ground-truth radius.
-    head_self_condition, head_matchability: the head's ``self_condition`` and
-    ``matchability_weight``; None = the head's default.
+    head_self_condition, head_matchability, head_wrong_matches: the head's
+    ``self_condition``, ``matchability_weight`` and ``wrong_match_share``; None = the head's
+    default.
     steps: k of the Diff-Reg(steps=k) row. warm_start_t, warm_steps: the warm-start row.
     threshold: read-out threshold of every learned row (mutual maxima strictly above it).
     ransac_iterations, ransac_tau: the rigid pose solver (3-point hypotheses, inlier distance).
@@ -210,6 +211,7 @@ class Registration3DConfig(Config):
     head_layers: int = 4
     head_self_condition: Optional[float] = None
     head_matchability: Optional[float] = None
+    head_wrong_matches: Optional[float] = None
     knn: int = 16
     voxel_size: float = 0.08
     match_radius: float = 0.06
@@ -467,7 +469,8 @@ def build_head(task: str, cfg: Registration3DConfig, seed: int) -> MatchingMatri
     options = {
         key: value
         for key, value in (("self_condition", cfg.head_self_condition),
-                           ("matchability_weight", cfg.head_matchability))
+                           ("matchability_weight", cfg.head_matchability),
+                           ("wrong_match_share", cfg.head_wrong_matches))
         if value is not None
     }  # fmt: skip
     with torch.random.fork_rng(devices=[]):
