@@ -16,6 +16,7 @@ from diffreg_plugin.bench.hosts.lepard import make_lepard_batch
 from diffreg_plugin.bench.runners import registration3d as r3d
 
 # The tiniest benchmark: seconds per task.
+NO_MATCHES = ("IR", "hits", "FMR", "matches")  # FPFH + RANSAC reports no correspondences
 TINY = dict(
     points=96, superpoints=12, train_pairs=6, test_pairs=2, iterations=3, batch_size=2,
     warmup=1, d_model=24, host_layers=2, head_layers=2, knn=6, steps=2, warm_steps=2,
@@ -50,7 +51,7 @@ def test_quick_run_has_every_row_finite_numbers_files_and_is_reproducible(task, 
         for row, values in block["rows"].items():
             assert labels[row] in table
             for key, value in values["mean"].items():
-                if row == "baseline" and task == "rigid3d" and key in ("IR", "FMR", "matches"):
+                if row == "baseline" and task == "rigid3d" and key in NO_MATCHES:
                     assert value is None  # FPFH+RANSAC returns no correspondences
                     continue
                 assert value is not None and math.isfinite(value), (name, row, key, value)
@@ -65,10 +66,32 @@ def test_quick_run_has_every_row_finite_numbers_files_and_is_reproducible(task, 
     again = r3d.run(task, quick=True, seeds=(0,), progress=False, verbose=False, **TINY)
     assert _numbers(again) == _numbers(result)
     for order in result["ordering"].values():
-        pairs = [(s["from"], s["to"]) for s in order["steps"]]
-        assert pairs == list(zip(r3d.ORDERING, r3d.ORDERING[1:]))
-        assert all(s["lo"] <= s["delta"] <= s["hi"] for s in order["steps"])
-        assert "paired bootstrap" in table
+        for key in ("steps", "hits_steps"):
+            pairs = [(s["from"], s["to"]) for s in order[key]]
+            assert pairs == list(zip(r3d.ORDERING, r3d.ORDERING[1:]))
+            assert all(s["lo"] <= s["delta"] <= s["hi"] for s in order[key])
+    assert "paired bootstrap" in table and "order on GT hits" in table
+
+
+def test_ordering_on_gt_hits_sees_a_gain_below_the_rr_floor():
+    def pairs(hits):
+        return [[{"rmse": 1.0, "hits": h} for h in hits]]  # never registered
+
+    few, more = [2] * 20, [5] * 20
+    table = {
+        r: {"per_pair": pairs(few if r in ("host", "backbone") else more)} for r in r3d.ORDERING
+    }
+    steps = r3d.ordering({"task": "rigid3d", "sets": {"s": {"pairs": 20, "rows": table}}})["s"]
+    assert all(s["delta"] == 0 for s in steps["steps"])  # RR cannot tell
+    gain = steps["hits_steps"][1]
+    assert (gain["from"], gain["to"]) == ("backbone", "steps1")
+    assert gain["resolved"] and gain["delta"] == 3.0
+    assert all(s["delta"] == 0 for s in steps["hits_steps"][2:])
+    del table["best8"]["per_pair"][0][0]["hits"]  # a row without hits: no hits ordering
+    assert (
+        "hits_steps"
+        not in r3d.ordering({"task": "rigid3d", "sets": {"s": {"pairs": 20, "rows": table}}})["s"]
+    )
 
 
 def test_ordering_resolves_a_clear_gain_and_a_clear_loss():

@@ -38,6 +38,9 @@ nearest matched source superpoints (inverse distance, :func:`interpolate_flow`).
 
 Metrics and thresholds (object diameter = 1; stated in every result as ``thresholds``):
 
+- both: hits = ground-truth matches among a pair's read-out matches (IR x matches, the
+  "GT hits" of the chain diagnosis), a match-level count that still moves where RR sits at
+  its floor;
 - rigid: IR = fraction of matches within 0.1 under the ground truth (3DMatch: 0.1 m with the
   same 0.06 coarse ground-truth radius as here); FMR = fraction of pairs with IR > 0.05; RR =
   fraction of pairs whose pose has an RMSE over the clean source points below 0.1 (3DMatch's
@@ -58,7 +61,7 @@ train and runs once (with the first seed).
 
 The ``ordering`` section of the result compares adjacent rows of host -> backbone -> steps=1
 -> steps=k -> best of 4 -> best of 8 on the main metric (RR, NFMR) with a paired bootstrap over
-the test pairs (95 % interval; :func:`ordering`).
+the test pairs (95 % interval; :func:`ordering`), and the same steps on the GT hits.
 
 ``diffreg bench rigid3d|nonrigid3d [--quick] [--seeds 0 1] [--iterations N] [--test-pairs N]
 [--out DIR]`` runs it from the command line and writes ``registration3d_<task>[_quick].json``
@@ -140,7 +143,7 @@ SET_NAMES: Dict[str, Dict[str, str]] = {
 }  # fmt: skip
 
 #: Decimals per metric in the printed tables (3 for the others).
-DIGITS = {"ms_per_pair": 0, "matches": 1, "RRE": 1}
+DIGITS = {"ms_per_pair": 0, "matches": 1, "hits": 1, "RRE": 1}
 
 #: Row keys in table order (labels depend on the config, see :func:`row_labels`).
 ROWS = ("host", "backbone", "steps1", "stepsk", "best4", "best8", "warm", "baseline")
@@ -570,6 +573,7 @@ def _rigid_pair_metrics(
     if has_matches:
         out["ir"] = metrics.inlier_ratio(src_c.double(), tgt_c.double(), R_gt, t_gt, thr["ir"])
         out["matches"] = int(src_c.shape[0])
+        out["hits"] = round(out["ir"] * out["matches"])
     return out
 
 
@@ -596,6 +600,7 @@ def _nonrigid_pair_metrics(
     out = {
         "ir": ir,
         "matches": int(len(index)),
+        "hits": round(ir * len(index)),
         "nfmr": metrics.nfmr(
             anchor_src.double(),
             anchor_tgt.double(),
@@ -692,11 +697,13 @@ def _aggregate(task: str, per_pair: Sequence[Dict[str, Any]]) -> Dict[str, Optio
         ir = [p["ir"] for p in per_pair] if has else None
         out["IR"] = float(np.mean(ir)) if has else None
         out["FMR"] = metrics.feature_match_recall(ir, thr["fmr"]) if has else None
+        out["hits"] = float(np.mean([p["hits"] for p in per_pair])) if has else None
         out["RR"] = metrics.registration_recall([p["rmse"] for p in per_pair], thr["rr"])
         out["RRE"] = float(np.median([p["rre"] for p in per_pair]))
         out["RTE"] = float(np.median([p["rte"] for p in per_pair]))
     else:
         out["IR"] = float(np.mean([p["ir"] for p in per_pair]))
+        out["hits"] = float(np.mean([p["hits"] for p in per_pair]))
         out["NFMR"] = float(np.mean([p["nfmr"] for p in per_pair]))
         for key in ("EPE", "AccS", "AccR", "Outlier"):
             out[key] = float(np.mean([p[key] for p in per_pair]))
@@ -708,8 +715,8 @@ def _aggregate(task: str, per_pair: Sequence[Dict[str, Any]]) -> Dict[str, Optio
 def metric_columns(task: str) -> Tuple[str, ...]:
     """The table's metric columns of ``task`` (the first is the main metric)."""
     if task == "rigid3d":
-        return ("RR", "IR", "FMR", "RRE", "RTE", "matches", "ms_per_pair")
-    return ("NFMR", "IR", "EPE", "AccS", "AccR", "Outlier", "matches", "ms_per_pair")
+        return ("RR", "IR", "hits", "FMR", "RRE", "RTE", "matches", "ms_per_pair")
+    return ("NFMR", "IR", "hits", "EPE", "AccS", "AccR", "Outlier", "matches", "ms_per_pair")
 
 
 def train_models(
@@ -1003,6 +1010,11 @@ def ordering(result: Dict[str, Any], resamples: int = 1000) -> Dict[str, Any]:
     seeds, the same resampled pairs for both rows, :func:`paired_bootstrap`) gives the
     difference and its 95 % interval. A step "holds" when the difference is >= 0, is
     "resolved" when the interval lies above 0 and "falls" when it lies below 0.
+
+    The same steps on the GT hits (ground-truth matches among the read-out matches) go to
+    ``hits_steps`` when every row has them: they judge the matches where the main metric
+    sits at its floor (a pose from a few coarse matches in a small overlap misses RR's
+    threshold however many of them are right).
     """
     task = result["task"]
     main = metric_columns(task)[0]
@@ -1010,17 +1022,32 @@ def ordering(result: Dict[str, Any], resamples: int = 1000) -> Dict[str, Any]:
     for name, block in result["sets"].items():
         rows = block["rows"]
         chain = [r for r in ORDERING if r in rows and rows[r]["per_pair"]]
-        steps = []
-        for a, b in zip(chain, chain[1:]):
-            va = np.array([per_pair_main(task, p) for p in rows[a]["per_pair"]])
-            vb = np.array([per_pair_main(task, p) for p in rows[b]["per_pair"]])
-            ci = paired_bootstrap(vb, va, lambda v: v.mean(1), resamples, seed=0)
-            steps.append({
-                "from": a, "to": b, "delta": ci["delta"], "lo": ci["lo"], "hi": ci["hi"],
-                "holds": ci["delta"] >= 0, "resolved": ci["lo"] > 0, "falls": ci["hi"] < 0,
-            })  # fmt: skip
-        checks[name] = {"metric": main, "steps": steps, "pairs": block["pairs"]}
+        main_steps = _ordered_steps(rows, chain, lambda p: per_pair_main(task, p), resamples)
+        checks[name] = {"metric": main, "steps": main_steps, "pairs": block["pairs"]}
+        if all("hits" in q for r in chain for seed in rows[r]["per_pair"] for q in seed):
+            checks[name]["hits_steps"] = _ordered_steps(
+                rows, chain, lambda p: [float(q["hits"]) for q in p], resamples
+            )
     return checks
+
+
+def _ordered_steps(
+    rows: Mapping[str, Any],
+    chain: Sequence[str],
+    values: Callable[[Sequence[Dict[str, Any]]], List[float]],
+    resamples: int,
+) -> List[Dict[str, Any]]:
+    """Paired-bootstrap steps between adjacent rows of ``chain`` on one per-pair value."""
+    out = []
+    for a, b in zip(chain, chain[1:]):
+        va = np.array([values(p) for p in rows[a]["per_pair"]])
+        vb = np.array([values(p) for p in rows[b]["per_pair"]])
+        ci = paired_bootstrap(vb, va, lambda v: v.mean(1), resamples, seed=0)
+        out.append({
+            "from": a, "to": b, "delta": ci["delta"], "lo": ci["lo"], "hi": ci["hi"],
+            "holds": ci["delta"] >= 0, "resolved": ci["lo"] > 0, "falls": ci["hi"] < 0,
+        })  # fmt: skip
+    return out
 
 
 def versus_baseline(result: Dict[str, Any], resamples: int = 1000) -> Dict[str, Any]:
@@ -1078,13 +1105,16 @@ def format_table(
         lines += format_grid(head, cells)
         order = result.get("ordering", {}).get(name)
         if order:
-            lines.append(f"order on {order['metric']} (paired bootstrap 95 % CI over the pairs):")
-            for s in order["steps"]:
-                mark = "resolved" if s["resolved"] else "falls" if s["falls"] else "within CI"
-                lines.append(
-                    f"  {s['from']} -> {s['to']}: {s['delta']:+.3f} "
-                    f"[{s['lo']:+.3f}, {s['hi']:+.3f}] ({mark})"
-                )
+            for metric, key in ((order["metric"], "steps"), ("GT hits", "hits_steps")):
+                if key not in order:
+                    continue
+                lines.append(f"order on {metric} (paired bootstrap 95 % CI over the pairs):")
+                for s in order[key]:
+                    mark = "resolved" if s["resolved"] else "falls" if s["falls"] else "within CI"
+                    lines.append(
+                        f"  {s['from']} -> {s['to']}: {s['delta']:+.3f} "
+                        f"[{s['lo']:+.3f}, {s['hi']:+.3f}] ({mark})"
+                    )
         versus = result.get("versus_baseline", {}).get(name)
         if versus and order:
             lines.append(f"minus the baseline on {order['metric']} (paired bootstrap 95 % CI):")
