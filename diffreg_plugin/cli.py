@@ -271,6 +271,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="rigid3d: refine the learned rows' RANSAC poses with ICP (as diffreg register does)",
     )
     task.add_argument(
+        "--head-wrong-matches",
+        type=_share,
+        default=None,
+        metavar="SHARE",
+        help="rigid3d/nonrigid3d: share of the head's training items whose noisy input is "
+        "built with wrong matches injected (wrong_match_share; default 0)",
+    )
+    task.add_argument(
         "--hold-out-scans",
         action="store_true",
         help="rigid3d/nonrigid3d: keep the real scans (the Stanford bunny) out of training",
@@ -596,6 +604,16 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _share(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {value}")
     return value
 
 

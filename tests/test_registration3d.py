@@ -118,6 +118,10 @@ def test_cli_passes_budget_options(monkeypatch):
     assert seen["iterations"] == 7 and seen["test_pairs"] == 12 and seen["seeds"] == [3, 4]
     with pytest.raises(SystemExit):
         cli.build_parser().parse_args(["bench", "rigid3d", "--test-pairs", "0"])
+    args = cli.build_parser().parse_args(["bench", "rigid3d", "--head-wrong-matches", "0.5"])
+    assert r3d.main(args) == 0 and seen["head_wrong_matches"] == 0.5
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["bench", "rigid3d", "--head-wrong-matches", "1.5"])
 
 
 def test_config_and_task_errors():

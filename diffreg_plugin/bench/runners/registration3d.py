@@ -1161,7 +1161,8 @@ def main(args: Any) -> int:
     """``diffreg bench rigid3d|nonrigid3d`` (options parsed by the CLI)."""
     options = {"iterations": "iterations", "test_pairs": "test_pairs", "test_sets": "test_sets",
                "train_rotation": "train_rotation_deg", "host_frame": "host_frame",
-               "host_features": "host_features"}  # fmt: skip
+               "host_features": "host_features",
+               "head_wrong_matches": "head_wrong_matches"}  # fmt: skip
     overrides = {
         field: value for key, field in options.items()
         if (value := getattr(args, key, None)) is not None
