@@ -228,9 +228,13 @@ def inject_wrong_matches(
     Returns:
         (B, M, N) 0/1 in ``x0``'s dtype; ``x0`` is not modified.
     """
+    sizes: dict = {}
+    check_tensor("x0", x0, ("B", "M", "N"), sizes=sizes, floating=True)
+    check_tensor("mask0", mask0, ("B", "M"), sizes=sizes, dtype=torch.bool)
+    check_tensor("mask1", mask1, ("B", "N"), sizes=sizes, dtype=torch.bool)
+    check_tensor("ratio", ratio, ("B",), sizes=sizes, floating=True)
     B, M, N = x0.shape
-    check_tensor("ratio", ratio, (B,), floating=True)
-    if M == 0 or N == 0:
+    if B == 0 or M == 0 or N == 0:
         return x0.clone()
     where = generator.device if generator is not None else x0.device
     ones = x0 > 0.5

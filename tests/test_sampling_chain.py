@@ -241,6 +241,9 @@ def test_injection_leaves_items_without_matches_and_empty_inputs_alone():
     assert empty.shape == (2, 0, 5)
     with pytest.raises(ValueError, match="ratio"):
         inject_wrong_matches(gt, *masks, torch.full((3,), 0.5))
+    with pytest.raises(ValueError, match="mask1"):
+        inject_wrong_matches(gt, masks[0], masks[1][:, :4], torch.full((2,), 0.5))
+    assert inject_wrong_matches(gt[:0], masks[0][:0], masks[1][:0], torch.zeros(0)).shape[0] == 0
 
 
 def test_wrong_match_share_changes_the_input_not_the_target():
@@ -252,8 +255,11 @@ def test_wrong_match_share_changes_the_input_not_the_target():
         with Recorder(head, lambda m, c: m) as rec:
             out = head.training_loss(cond, gt, t=t, generator=torch.Generator().manual_seed(1))
         seen[share] = rec.inputs[0][0]
-        assert torch.isfinite(out.loss)
-    assert not torch.equal(seen[0.0], seen[1.0])  # same draws, but wrong matches went in
+        target = head._loss_fn(out.x0_pred, gt, cond.mask0, cond.mask1, **head._loss_kwargs())
+        assert torch.allclose(out.loss, target)  # scored against the ground truth
+    assert not torch.equal(seen[0.0], seen[1.0])
+    injected = head._with_wrong_matches(gt, cond, torch.Generator().manual_seed(1))
+    assert not torch.equal(injected, gt) and injected.sum(2).max() <= 1  # wrong matches went in
     off = small_head().train()
     with Recorder(off, lambda m, c: m) as rec:
         off.training_loss(cond, gt, t=t, generator=torch.Generator().manual_seed(1))
