@@ -76,9 +76,10 @@ def test_an_untrained_head_is_the_projection_of_the_log_prior():
     x_t, t = torch.randn(1, 6, 5), torch.tensor([500])
     with torch.no_grad():
         out = head(x_t, t, cond)
-    torch.testing.assert_close(out.logits, prior.clamp_min(1e-6).log())
+    torch.testing.assert_close(out.logits, prior.clamp_min(head.config.prior_floor).log())
     sample = head.sample(cond, 2, generator=torch.Generator().manual_seed(0))
     assert sample.matrix[0, :5].argmax(-1).tolist() == partners.tolist()
+    assert sample.matrix[0, 5].sum() < 0.5  # the unmatched row goes to the dustbin
 
 
 def test_chains_carry_the_prior():
