@@ -13,7 +13,14 @@ from typing import NamedTuple, Optional
 import torch
 from torch import Tensor
 
-from diffreg_plugin._checks import check_mask, check_same_device, check_tensor, is_tracing
+from diffreg_plugin._checks import (
+    check_int,
+    check_mask,
+    check_positive,
+    check_same_device,
+    check_tensor,
+    is_tracing,
+)
 from diffreg_plugin._numerics import autocast_off
 
 __all__ = [
@@ -23,6 +30,7 @@ __all__ = [
     "ProcrustesResult",
     "weighted_procrustes",
     "apply_transform",
+    "pose_fitness",
     "ransac_procrustes",
     "icp_refine",
     "interpolate_flow",
@@ -286,6 +294,66 @@ def apply_transform(points: Tensor, R: Tensor, t: Tensor) -> Tensor:
 
 
 # ----- robust estimators on correspondences ------------------------------------------------
+def pose_fitness(src: Tensor, tgt: Tensor, R: Tensor, t: Tensor, radius: float) -> Tensor:
+    """Share of ``src`` points that land within ``radius`` of a ``tgt`` point, per pose.
+
+    A check of a pose that needs no correspondences: it scores any pose on the clouds
+    themselves (the fitness of ICP and of Open3D's RANSAC). Computed in chunks of poses, so
+    memory stays near 4 M distances whatever the number of poses.
+
+    Args:
+        src: (P, 3) source cloud. tgt: (Q, 3) target cloud.
+        R: (H, 3, 3) rotations, t: (H, 3) translations, ``tgt ~= src @ R.T + t``.
+        radius: distance in the unit of the clouds (> 0).
+
+    Returns:
+        (H,) float64 shares in [0, 1]; zeros when either cloud is empty.
+    """
+    check_tensor("src", src, (None, 3), floating=True)
+    check_tensor("tgt", tgt, (None, 3), floating=True)
+    sizes: dict = {}
+    check_tensor("R", R, ("H", 3, 3), sizes=sizes, floating=True)
+    check_tensor("t", t, ("H", 3), sizes=sizes, floating=True)
+    radius = check_positive("radius", radius)
+    src, tgt = src.detach().double(), tgt.detach().double()
+    R, t = R.detach().double(), t.detach().double()
+    H = R.shape[0]
+    if len(src) == 0 or len(tgt) == 0:
+        return torch.zeros(H, dtype=torch.float64, device=src.device)
+    chunk = max(1, 4_000_000 // (len(src) * len(tgt)))
+    shares = []
+    for k in range(0, H, chunk):
+        moved = src[None] @ R[k : k + chunk].transpose(1, 2) + t[k : k + chunk, None, :]
+        nearest = torch.cdist(moved, tgt[None].expand(len(moved), -1, -1)).amin(-1)
+        shares.append((nearest <= radius).double().mean(-1))
+    return torch.cat(shares) if shares else torch.zeros(0, dtype=torch.float64)
+
+
+def _refit_on_inliers(
+    src: Tensor, tgt: Tensor, R: Tensor, t: Tensor, inliers: Tensor, tau: float, rounds: int
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Refit H hypotheses (R (H, 3, 3), t (H, 3), inliers (H, K)) on their inliers, batched.
+
+    Each hypothesis stops on its own: at a degenerate fit (the last pose stays), or when its
+    inliers fall below 3 or no longer change (the new pose stays, the inliers do not).
+    """
+    H, K = inliers.shape
+    xs, ys = src[None].expand(H, K, 3), tgt[None].expand(H, K, 3)
+    active = torch.ones(H, dtype=torch.bool)
+    for _ in range(rounds):
+        if not bool(active.any()):
+            break
+        fit = weighted_procrustes(xs, ys, mask=inliers)
+        ok = active & ~fit.degenerate
+        R = torch.where(ok[:, None, None], fit.R, R)
+        t = torch.where(ok[:, None], fit.t, t)
+        new = (xs @ R.transpose(1, 2) + t[:, None, :] - ys).norm(dim=-1) < tau
+        moved_on = ok & (new.sum(1) >= 3) & (new != inliers).any(1)
+        inliers = torch.where(moved_on[:, None], new, inliers)
+        active = moved_on
+    return R, t, inliers
+
+
 def ransac_procrustes(
     src: Tensor,
     tgt: Tensor,
@@ -294,6 +362,10 @@ def ransac_procrustes(
     tau: float = 0.08,
     refine: int = 3,
     generator: Optional[torch.Generator] = None,
+    clouds: Optional[tuple[Tensor, Tensor]] = None,
+    fitness_radius: float = 0.02,
+    candidates: int = 200,
+    fitness_points: int = 256,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """A rigid pose from putative correspondences: RANSAC over 3-point Procrustes hypotheses.
 
@@ -302,6 +374,12 @@ def ransac_procrustes(
     correspondences within ``tau`` wins (degenerate triplets count none), then its inliers are
     refitted ``refine`` times (inliers recomputed after each fit).
 
+    With ``clouds``, the inlier count only shortlists: the ``candidates`` hypotheses with the
+    most inliers are refitted, and the one whose moved source cloud has the largest
+    :func:`pose_fitness` at ``fitness_radius`` wins (ties: more inliers). Coarse matches that
+    miss their true partner by a neighbour or two often agree on a slightly wrong pose, which
+    then gathers more inliers than the true one; the clouds themselves tell the two apart.
+
     Args:
         src: (K, 3) source points of the correspondences.
         tgt: (K, 3) target points.
@@ -309,12 +387,30 @@ def ransac_procrustes(
         tau: inlier distance, unit of the points.
         refine: refits on the inliers.
         generator: random generator of the triplets (CPU).
+        clouds: optional (source cloud (P, 3), target cloud (Q, 3)), the full views in the
+            frame and unit of ``src`` / ``tgt``.
+        fitness_radius: distance of :func:`pose_fitness`, unit of the points.
+        candidates: hypotheses shortlisted for the fitness check (>= 1).
+        fitness_points: source-cloud points that the check uses (evenly spaced in index).
 
     Returns:
         (R (3, 3), t (3,), inliers (K,) bool) with ``tgt ~= src @ R.T + t``. With fewer than 3
         correspondences (or only degenerate triplets) R is the identity and t the centroid
         difference (0 for none), and ``inliers`` is all False: no pose was determined.
     """
+    check_tensor("src", src, ("K", 3), floating=True)
+    check_tensor("tgt", tgt, (src.shape[0], 3), floating=True)
+    iterations = check_int("iterations", iterations)
+    refine = check_int("refine", refine, low=0)
+    candidates = check_int("candidates", candidates)
+    fitness_points = check_int("fitness_points", fitness_points)
+    tau = check_positive("tau", tau)
+    fitness_radius = check_positive("fitness_radius", fitness_radius)
+    if clouds is not None:
+        if not isinstance(clouds, (tuple, list)) or len(clouds) != 2:
+            raise ValueError("clouds: expected a (source cloud (P, 3), target cloud (Q, 3)) pair")
+        check_tensor("clouds[0]", clouds[0], (None, 3), floating=True, finite=True)
+        check_tensor("clouds[1]", clouds[1], (None, 3), floating=True, finite=True)
     src, tgt = src.detach().double(), tgt.detach().double()
     K = src.shape[0]
     eye = torch.eye(3, dtype=torch.float64)
@@ -328,20 +424,21 @@ def ransac_procrustes(
     close = (pred - tgt[None]).norm(dim=-1) < tau
     repeated = (idx[:, 0] == idx[:, 1]) | (idx[:, 0] == idx[:, 2]) | (idx[:, 1] == idx[:, 2])
     count = close.sum(1).masked_fill(fit.degenerate | repeated, -1)
-    best = int(count.argmax())
-    if int(count[best]) < 3:
+    order = count.argsort(descending=True, stable=True)
+    if int(count[order[0]]) < 3:
         return eye, tgt.mean(0) - src.mean(0), none
-    R, t, inliers = fit.R[best], fit.t[best], close[best]
-    for _ in range(refine):
-        again = weighted_procrustes(src[None], tgt[None], mask=inliers[None])
-        if bool(again.degenerate[0]):
-            break
-        R, t = again.R[0], again.t[0]
-        new = (src @ R.T + t - tgt).norm(dim=-1) < tau
-        if int(new.sum()) < 3 or torch.equal(new, inliers):
-            break
-        inliers = new
-    return R, t, inliers
+    shortlist = order[: candidates if clouds is not None else 1]
+    shortlist = shortlist[count[shortlist] >= 3]
+    R, t, inliers = _refit_on_inliers(
+        src, tgt, fit.R[shortlist], fit.t[shortlist], close[shortlist], tau, refine
+    )  # fmt: skip
+    best = 0
+    if clouds is not None and len(shortlist) > 1:
+        cloud = clouds[0].detach()
+        if len(cloud) > fitness_points:
+            cloud = cloud[torch.linspace(0, len(cloud) - 1, fitness_points).round().long()]
+        best = int(pose_fitness(cloud, clouds[1], R, t, fitness_radius).argmax())
+    return R[best], t[best], inliers[best]
 
 
 def icp_refine(

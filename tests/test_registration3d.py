@@ -165,6 +165,76 @@ def test_ransac_procrustes_recovers_pose_among_outliers():
     assert torch.equal(R1, torch.eye(3, dtype=torch.float64)) and not none.any()
 
 
+def _drifted_matches(seed: int = 0):
+    """Clouds under a true pose, and matches of which a few follow it and more a drifted pose."""
+    g = torch.Generator().manual_seed(seed)
+    cloud = torch.rand(400, 3, generator=g, dtype=torch.float64)
+    R, t = _rotation(30.0), torch.tensor([0.1, 0.2, -0.1], dtype=torch.float64)
+    R_drift, t_drift = _rotation(36.0, axis=(0.8, 0.1, 0.3)), t + 0.15
+    src = torch.rand(40, 3, generator=g, dtype=torch.float64)
+    tgt = torch.cat([src[:8] @ R.T + t, src[8:24] @ R_drift.T + t_drift,
+                     torch.rand(16, 3, generator=g, dtype=torch.float64)])  # fmt: skip
+    return (cloud, cloud @ R.T + t), src, tgt, R, t
+
+
+def test_ransac_procrustes_lets_the_clouds_pick_among_the_most_supported_poses():
+    clouds, src, tgt, R, t = _drifted_matches()
+    kw = dict(iterations=400, tau=0.02)
+    # by inlier count alone the drifted pose (16 matches) beats the true one (8)
+    R0, _, inl0 = geometry.ransac_procrustes(
+        src, tgt, generator=torch.Generator().manual_seed(1), **kw
+    )
+    assert (R0 - R).abs().max() > 0.05 and int(inl0[8:24].sum()) == 16
+    R1, t1, inl1 = geometry.ransac_procrustes(
+        src, tgt, generator=torch.Generator().manual_seed(1), clouds=clouds, **kw
+    )
+    torch.testing.assert_close(R1, R, atol=1e-6, rtol=0)
+    torch.testing.assert_close(t1, t, atol=1e-6, rtol=0)
+    assert bool(inl1[:8].all()) and int(inl1[8:].sum()) <= 2
+    # a shortlist of one is the count's winner again; without clouds the shortlist is unused
+    R2, _, _ = geometry.ransac_procrustes(
+        src, tgt, generator=torch.Generator().manual_seed(1), clouds=clouds, candidates=1, **kw
+    )
+    R3, _, _ = geometry.ransac_procrustes(
+        src, tgt, generator=torch.Generator().manual_seed(1), candidates=7, **kw
+    )
+    assert torch.equal(R2, R0) and torch.equal(R3, R0)
+    with pytest.raises(ValueError, match="clouds"):
+        geometry.ransac_procrustes(src, tgt, clouds=clouds[0])
+    with pytest.raises(ValueError, match=r"clouds\[1\]"):
+        geometry.ransac_procrustes(src, tgt, clouds=(clouds[0], clouds[1][:, :2]))
+    for name, bad in (("fitness_radius", 0.0), ("candidates", 0), ("tau", -1.0), ("refine", -1)):
+        with pytest.raises(ValueError, match=name):
+            geometry.ransac_procrustes(src, tgt, clouds=clouds, **{name: bad})
+    with pytest.raises(ValueError, match="tgt"):
+        geometry.ransac_procrustes(src, tgt[:5])
+
+
+def test_pose_fitness():
+    clouds, _, _, R, t = _drifted_matches()
+    poses = (
+        torch.stack([R, torch.eye(3, dtype=torch.float64)]),
+        torch.stack([t, torch.zeros(3, dtype=torch.float64)]),
+    )
+    share = geometry.pose_fitness(*clouds, *poses, radius=1e-6)
+    assert share[0] == 1.0 and share[1] < 0.05 and share.dtype == torch.float64
+    # chunked over poses: many poses give the same shares as one at a time
+    many = geometry.pose_fitness(
+        clouds[0], clouds[1], poses[0].repeat(20, 1, 1), poses[1].repeat(20, 1), 0.05
+    )
+    assert torch.equal(many, geometry.pose_fitness(*clouds, *poses, radius=0.05).repeat(20))
+    empty = torch.zeros(0, 3, dtype=torch.float64)
+    assert torch.equal(
+        geometry.pose_fitness(empty, clouds[1], *poses, radius=0.1),
+        torch.zeros(2, dtype=torch.float64),
+    )
+    assert geometry.pose_fitness(*clouds, poses[0][:0], poses[1][:0], radius=0.1).shape == (0,)
+    with pytest.raises(ValueError, match="radius"):
+        geometry.pose_fitness(*clouds, *poses, radius=float("nan"))
+    with pytest.raises(ValueError, match="t"):
+        geometry.pose_fitness(*clouds, poses[0], poses[1][:1], radius=0.1)
+
+
 def test_interpolate_flow():
     g = torch.Generator().manual_seed(1)
     anchors = torch.rand(10, 3, generator=g, dtype=torch.float64)

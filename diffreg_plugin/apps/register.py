@@ -25,9 +25,10 @@ from diffreg_plugin.bench.runners.registration3d import (
     TASKS,
     Registration3DConfig,
     make_config,
+    pose_check,
     read_matches,
 )
-from diffreg_plugin.geometry import icp_refine, interpolate_flow, ransac_procrustes
+from diffreg_plugin.geometry import icp_refine, interpolate_flow, pose_fitness, ransac_procrustes
 from diffreg_plugin.wrap import unwrap, wrap
 
 __all__ = [
@@ -241,7 +242,7 @@ def register_clouds(
     if not nonrigid:
         R, t, inlier = ransac_procrustes(
             src_c, tgt_c, iterations=cfg.ransac_iterations, tau=cfg.ransac_tau,
-            generator=torch.Generator().manual_seed(seed),
+            generator=torch.Generator().manual_seed(seed), **pose_check(cfg, sub_s, sub_t),
         )  # fmt: skip
         valid = int(inlier.sum()) >= 3
         if valid and refine:
@@ -309,9 +310,9 @@ def pose_overlap(
     learned and a classical pose alike. src: (P, 3), tgt: (Q, 3), R: (3, 3), t: (3,), with
     ``tgt ~= src @ R.T + t``; tau in the clouds' unit.
     """
-    moved = torch.from_numpy(np.asarray(src, dtype=np.float64) @ np.asarray(R).T + t)
-    nearest = torch.cdist(moved, torch.from_numpy(np.asarray(tgt, dtype=np.float64))).amin(1)
-    return float((nearest <= tau).double().mean()) if len(nearest) else 0.0
+    src, tgt = (torch.from_numpy(np.asarray(p, dtype=np.float64)) for p in (src, tgt))
+    R, t = (torch.from_numpy(np.asarray(a, dtype=np.float64))[None] for a in (R, t))
+    return float(pose_fitness(src, tgt, R, t, tau)[0])
 
 
 def write_registration(result: Dict[str, Any], path: Path) -> Path:

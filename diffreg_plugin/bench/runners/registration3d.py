@@ -32,9 +32,11 @@ start from the same host weights and see the same batches).
 
 Read-out (the same for every learned row): matches are the mutual maxima of the matrix above
 ``threshold`` (:func:`~diffreg_plugin.geometry.extract_matches`), between the coarse
-superpoints. Rigid pose: :func:`ransac_procrustes` over those matches (3-point hypotheses, a
-weighted-Procrustes refit on the inliers). Non-rigid flow: each point's flow blended from its 3
-nearest matched source superpoints (inverse distance, :func:`interpolate_flow`).
+superpoints. Rigid pose: :func:`ransac_procrustes` over those matches (3-point hypotheses;
+the ``fitness_candidates`` with the most inliers are refitted on their inliers, and the one
+that lays the most source points within ``fitness_radius`` of the target view wins).
+Non-rigid flow: each point's flow blended from its 3 nearest matched source superpoints
+(inverse distance, :func:`interpolate_flow`).
 
 Metrics and thresholds (object diameter = 1; stated in every result as ``thresholds``):
 
@@ -120,6 +122,7 @@ __all__ = [
     "lepard_batch",
     "main",
     "make_test_sets",
+    "pose_check",
     "make_train_pairs",
     "read_matches",
     "run",
@@ -187,6 +190,9 @@ class Registration3DConfig(Config):
     steps: k of the Diff-Reg(steps=k) row. warm_start_t, warm_steps: the warm-start row.
     threshold: read-out threshold of every learned row (mutual maxima strictly above it).
     ransac_iterations, ransac_tau: the rigid pose solver (3-point hypotheses, inlier distance).
+    fitness_candidates, fitness_radius: the hypotheses with the most inliers that the solver
+    shortlists and refits, and the distance at which it then scores each on the full views
+    (:func:`~diffreg_plugin.geometry.pose_fitness`); 1 = the inlier count alone decides.
     icp: refine the learned rows' RANSAC poses with point-to-point ICP on the full views
     (:func:`icp_refine`, as ``diffreg register`` does; the classical baseline always has ICP).
     fpfh_voxel: the FPFH baseline's voxel size. cpd_max_points, cpd_iterations: CPD's caps.
@@ -224,6 +230,8 @@ class Registration3DConfig(Config):
     threshold: float = 0.1
     ransac_iterations: int = 1000
     ransac_tau: float = 0.08
+    fitness_candidates: int = 200
+    fitness_radius: float = 0.02
     icp: bool = False
     fpfh_voxel: float = 0.03
     cpd_max_points: int = 256
@@ -246,7 +254,7 @@ class Registration3DConfig(Config):
             )
         for name in ("points", "superpoints", "train_pairs", "test_pairs", "iterations",
                      "batch_size", "steps", "warm_steps", "ransac_iterations", "knn",
-                     "cpd_max_points", "cpd_iterations"):  # fmt: skip
+                     "fitness_candidates", "cpd_max_points", "cpd_iterations"):  # fmt: skip
             check_int(name, getattr(self, name))
         if self.superpoints < 4 or self.points < self.superpoints:
             raise ValueError(
@@ -262,7 +270,8 @@ class Registration3DConfig(Config):
                 f"warm_start_t: expected 0 <= warm_start_t < 1000 with warm_steps <= "
                 f"warm_start_t + 1, got {self.warm_start_t} and {self.warm_steps}"
             )
-        for name in ("lr", "voxel_size", "match_radius", "ransac_tau", "fpfh_voxel"):
+        for name in ("lr", "voxel_size", "match_radius", "ransac_tau", "fitness_radius",
+                     "fpfh_voxel"):  # fmt: skip
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected a number > 0, got {getattr(self, name)!r}")
         if not 0.0 <= self.threshold < 1.0:
@@ -556,6 +565,15 @@ def read_matches(conf: Tensor, data: dict, threshold: float) -> Tuple[Tensor, Te
     return src, tgt, torch.stack([m.i, m.j], 1)
 
 
+def pose_check(cfg: Registration3DConfig, src: np.ndarray, tgt: np.ndarray) -> Dict[str, Any]:
+    """:func:`ransac_procrustes` keywords of the fitness check on the views (P, 3), (Q, 3)."""
+    return {
+        "clouds": (torch.from_numpy(np.asarray(src)), torch.from_numpy(np.asarray(tgt))),
+        "candidates": cfg.fitness_candidates,
+        "fitness_radius": cfg.fitness_radius,
+    }
+
+
 # ----- per-pair evaluation ----------------------------------------------------------------------
 def _rigid_pair_metrics(
     pair: Any, src_c: Tensor, tgt_c: Tensor, R: Tensor, t: Tensor, has_matches: bool
@@ -636,7 +654,7 @@ def _evaluate_host(
         if task == "rigid3d":
             R, t, inliers = ransac_procrustes(
                 src_c, tgt_c, iterations=cfg.ransac_iterations, tau=cfg.ransac_tau,
-                generator=generator,
+                generator=generator, **pose_check(cfg, pair.src, pair.tgt),
             )  # fmt: skip
             if cfg.icp and bool(inliers.any()):
                 R, t, _ = icp_refine(
