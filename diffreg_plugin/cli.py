@@ -271,6 +271,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="rigid3d: refine the learned rows' RANSAC poses with ICP (as diffreg register does)",
     )
     task.add_argument(
+        "--fitness-candidates",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="rigid3d: RANSAC hypotheses with the most inliers that are then scored on the full "
+        "views, the best kept (default 200; 1 = the inlier count alone decides)",
+    )
+    task.add_argument(
         "--head-wrong-matches",
         type=_share,
         default=None,

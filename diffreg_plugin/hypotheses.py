@@ -15,6 +15,11 @@ what its read-out would return.
 - ``confidence``: the summed matrix value of the hard matches (any task, no geometry).
 - ``rigid_inliers``: the most hard matches one rigid motion explains within ``radius`` (a
   batched RANSAC over 3-match hypotheses); needs ``cond.pos0``/``pos1`` (B, L, 3).
+- ``rigid_fitness``: the fitness of each chain's RANSAC pose on the full views (the share of
+  source points it lays within ``fitness_radius`` of the target view); needs the positions and
+  ``cond.extras["clouds"]``, one (source cloud, target cloud) pair per item of the condition
+  before it was repeated for the K chains (the Lepard adapter fills it from Lepard's
+  ``src_pcd_list`` / ``tgt_pcd_list``).
 - ``isometry``: hard matches whose distances to their ``k`` nearest matched neighbours are
   kept within ``radius`` by the match (locally rigid, non-rigid motions); needs positions.
 """
@@ -26,10 +31,15 @@ from torch import Tensor
 
 from diffreg_plugin._checks import check_int, check_positive
 from diffreg_plugin.api import MatchingCondition
-from diffreg_plugin.geometry import mutual_max_mask, weighted_procrustes
+from diffreg_plugin.geometry import (
+    mutual_max_mask,
+    pose_fitness,
+    ransac_procrustes,
+    weighted_procrustes,
+)
 from diffreg_plugin.registry import SCORERS
 
-__all__ = ["confidence_score", "rigid_inlier_score", "isometry_score"]
+__all__ = ["confidence_score", "rigid_inlier_score", "rigid_fitness_score", "isometry_score"]
 
 
 def _hard_partners(matrix: Tensor, cond: MatchingCondition, threshold: float, name: str):
@@ -91,6 +101,62 @@ def rigid_inlier_score(
     inliers = close.sum(-1).masked_fill(fit.degenerate.view(B, hypotheses), 0)
     best = inliers.amax(-1)
     return torch.where(enough, best, count).to(x.dtype)
+
+
+@SCORERS.register("rigid_fitness")
+def rigid_fitness_score(
+    matrix: Tensor,
+    cond: MatchingCondition,
+    *,
+    threshold: float = 0.1,
+    radius: float = 0.08,
+    fitness_radius: float = 0.02,
+    hypotheses: int = 1000,
+    candidates: int = 200,
+    seed: int = 0,
+) -> Tensor:
+    """The fitness on the full views of each item's rigid pose, (B,) float64 in [0, 1].
+
+    Each item's hard matches go through :func:`~diffreg_plugin.geometry.ransac_procrustes`
+    with the views (``hypotheses`` triplets, inlier distance ``radius``, ``candidates``
+    re-scored at ``fitness_radius``; the triplets from a private generator seeded with
+    ``seed``); the item scores the :func:`~diffreg_plugin.geometry.pose_fitness` of the pose
+    it returns, 0 when no pose is found. So a chain is judged by the pose its read-out gives:
+    inlier counts favour chains whose near-miss matches agree on a slightly wrong pose.
+
+    ``cond.extras["clouds"]`` holds one (source cloud (P, 3), target cloud (Q, 3)) pair per
+    item of the condition before it was repeated for the chains: with B items and C clouds,
+    item b uses clouds ``b // (B / C)``. The clouds are in the frame and units of
+    ``cond.pos0`` / ``pos1``. Runs on the CPU (one RANSAC per item).
+    """
+    radius = check_positive("radius", radius)
+    clouds = cond.extras.get("clouds")
+    if not isinstance(clouds, (tuple, list)) or not clouds:
+        raise ValueError(
+            "scorer 'rigid_fitness' needs cond.extras['clouds']: one (source cloud (P, 3), "
+            "target cloud (Q, 3)) pair per item (use 'rigid_inliers' without the views)"
+        )
+    matched, x, y = _hard_partners(matrix, cond, threshold, "rigid_fitness")
+    B = x.shape[0]
+    if B % len(clouds):
+        raise ValueError(
+            f"cond.extras['clouds']: {len(clouds)} pairs do not divide the {B} items scored"
+        )
+    chains = B // len(clouds)
+    scores = torch.zeros(B, dtype=torch.float64)
+    for b in range(B):
+        src_cloud, tgt_cloud = clouds[b // chains]
+        keep = matched[b]
+        R, t, inliers = ransac_procrustes(
+            x[b, keep].detach().cpu(), y[b, keep].detach().cpu(), iterations=hypotheses,
+            tau=radius, generator=torch.Generator().manual_seed(int(seed)),
+            clouds=(src_cloud.cpu(), tgt_cloud.cpu()), candidates=candidates,
+            fitness_radius=fitness_radius,
+        )  # fmt: skip
+        if bool(inliers.any()):
+            scores[b] = pose_fitness(src_cloud.cpu(), tgt_cloud.cpu(), R[None], t[None],
+                                     fitness_radius)[0]  # fmt: skip
+    return scores.to(matrix.device)
 
 
 @SCORERS.register("isometry")

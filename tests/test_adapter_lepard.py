@@ -32,6 +32,7 @@ from diffreg_plugin.bench.hosts.lepard import (
     mutual_nn_matches,
     random_transform,
 )
+from diffreg_plugin.hypotheses import rigid_fitness_score
 from diffreg_plugin.registry import ADAPTERS
 from diffreg_plugin.wrap import get_state, is_wrapped, pop_diffusion_loss, unwrap, wrap
 
@@ -543,6 +544,27 @@ def test_adapter_attaches_to_reference_host_as_to_lepard():
         sample, data["s_pcd"], data["t_pcd"], data["src_mask"], data["tgt_mask"]
     )
     assert torch.equal(out["R_s2t_pred"], R)
+
+
+def test_adapter_passes_the_views_to_the_rigid_fitness_scorer():
+    srcs, tgts, Ts = rigid_pairs(2, n=96)
+    data = make_lepard_batch(srcs, tgts, Ts, num_superpoints=24, match_radius=0.06)
+    seen = []
+
+    def scorer(matrix, cond, *, threshold):
+        seen.append(cond)
+        return rigid_fitness_score(matrix, cond, threshold=threshold, hypotheses=20)
+
+    host = small_host()
+    wrap(host, "lepard", make_head(feat_dim=48), num_steps=STEPS, seed=SEED,
+         sample_kwargs={"num_samples": 3, "scorer": scorer})  # fmt: skip
+    with torch.no_grad():
+        host.eval()(dict(data))
+    clouds = seen[0].extras["clouds"]
+    assert len(clouds) == 2 and seen[0].batch_size == 6  # 2 items x 3 chains, views shared
+    assert all(c[0] is s and c[1] is t for c, s, t in zip(clouds, srcs, tgts))
+    scores = get_state(host).last_sample.scores
+    assert scores.shape == (2, 3) and bool(((scores >= 0) & (scores <= 1)).all())
 
 
 def test_reference_host_smoke_training_reduces_loss():

@@ -122,6 +122,12 @@ def test_cli_passes_budget_options(monkeypatch):
     assert r3d.main(args) == 0 and seen["head_wrong_matches"] == 0.5
     with pytest.raises(SystemExit):
         cli.build_parser().parse_args(["bench", "rigid3d", "--head-wrong-matches", "1.5"])
+    args = cli.build_parser().parse_args(["bench", "rigid3d", "--fitness-candidates", "1"])
+    assert r3d.main(args) == 0 and seen["fitness_candidates"] == 1
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["bench", "rigid3d", "--fitness-candidates", "0"])
+    with pytest.raises(ValueError, match="fitness_radius"):
+        r3d.make_config(fitness_radius=0.0)
 
 
 def test_config_and_task_errors():

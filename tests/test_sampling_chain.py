@@ -3,6 +3,7 @@ multi-hypothesis sampling and its scorers."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -12,7 +13,7 @@ import diffreg_plugin as drp
 from diffreg_plugin.api import MatchingCondition, create_denoiser
 from diffreg_plugin.diffusion import DDIMSampler, NoiseSchedule, inject_wrong_matches, q_sample
 from diffreg_plugin.heads.points3d import Deformable3DConfig
-from diffreg_plugin.hypotheses import isometry_score, rigid_inlier_score
+from diffreg_plugin.hypotheses import isometry_score, rigid_fitness_score, rigid_inlier_score
 
 
 def small_head(name="generic", **overrides):
@@ -367,6 +368,36 @@ def test_geometric_scorers_prefer_consistent_matches(scorer):
         )
     with pytest.raises(ValueError, match="radius"):
         scorer(right, cond, threshold=0.1, radius=0)
+
+
+def test_rigid_fitness_prefers_the_chain_whose_pose_fits_the_views():
+    g = torch.Generator().manual_seed(0)
+    cloud = torch.rand(300, 3, generator=g, dtype=torch.float64)
+    R = torch.linalg.matrix_exp(torch.tensor([[0, -0.5, 0.2], [0.5, 0, -0.1], [-0.2, 0.1, 0.0]]))
+    R_drift = torch.linalg.matrix_exp(
+        torch.tensor([[0, -0.6, 0.2], [0.6, 0, -0.2], [-0.2, 0.2, 0.0]])
+    )
+    R, R_drift = R.double(), R_drift.double()
+    x = torch.rand(40, 3, generator=g, dtype=torch.float64)
+    y = torch.cat([x @ R.T + 0.1, x @ R_drift.T + 0.25])  # true and drifted partners
+    views = ((cloud, cloud @ R.T + 0.1),)
+    cond = MatchingCondition(torch.zeros(1, 40, 4), torch.zeros(1, 80, 4), pos0=x[None],
+                             pos1=y[None], extras={"clouds": views})  # fmt: skip
+    true, drift = torch.zeros(1, 40, 80), torch.zeros(1, 40, 80)
+    true[0, torch.arange(10), torch.arange(10)] = 1  # 10 matches under the true pose
+    drift[0, torch.arange(30), 40 + torch.arange(30)] = 1  # 30 under a drifted one
+    chains = torch.cat([true, drift, torch.zeros(1, 40, 80)])
+    pair = cond.repeat_items(3)
+    options = dict(threshold=0.5, radius=0.02, hypotheses=200)
+    inliers = rigid_inlier_score(chains, pair, threshold=0.5, radius=0.02)
+    fitness = rigid_fitness_score(chains, pair, fitness_radius=0.01, **options)
+    assert inliers[1] > inliers[0] and fitness[0] > 0.99 > 0.5 > fitness[1]
+    assert fitness[2] == 0 and fitness.dtype == torch.float64  # no match, no pose
+    with pytest.raises(ValueError, match="clouds"):
+        rigid_fitness_score(chains, rigid_pair().repeat_items(3), **options)
+    two = dataclasses.replace(pair, extras={"clouds": cond.extras["clouds"] * 2})
+    with pytest.raises(ValueError, match="do not divide"):
+        rigid_fitness_score(chains, two, **options)
 
 
 def test_rigid3d_best_of_k_uses_the_voxel_size_radius():

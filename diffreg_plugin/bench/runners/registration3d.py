@@ -17,8 +17,9 @@ Diff-Reg(steps=1)      that host with the head sampling from noise, 1 step (eval
                        "replace": the refined matrix is what the host returns)
 Diff-Reg(steps=k)      the same with k steps
 Diff-Reg(best of K)    K = 4, 8 chains of k steps sampled at once
-                       (``sample_kwargs={"num_samples": K}``); the head's scorer
-                       (rigid: RANSAC inliers; non-rigid: local isometry) keeps one
+                       (``sample_kwargs={"num_samples": K}``); a scorer keeps one
+                       (rigid: the fitness of the chain's pose on the views,
+                       :func:`chain_scorer`; non-rigid: the head's, local isometry)
 Diff-Reg(warm ...)     the head warm-started from the host's own matrix noised to t
                        (``sample_kwargs={"init": "prior", "start_t": t}``), a few steps
 classical baseline     rigid: FPFH + RANSAC + ICP (Open3D); non-rigid: CPD (pycpd)
@@ -73,6 +74,7 @@ and ``.png``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import sys
 import time
@@ -107,6 +109,7 @@ from diffreg_plugin.bench.reporting import (
 from diffreg_plugin.bench.training import warmup_cosine
 from diffreg_plugin.config import Config
 from diffreg_plugin.geometry import extract_matches, icp_refine, interpolate_flow, ransac_procrustes
+from diffreg_plugin.hypotheses import rigid_fitness_score
 from diffreg_plugin.wrap import unwrap, wrap
 
 __all__ = [
@@ -803,12 +806,26 @@ def _step_costs(models: Dict[str, Tuple[torch.nn.Module, Any]], batch: dict, rou
     return out
 
 
-def head_rows(cfg: Registration3DConfig) -> Dict[str, Tuple[int, Dict[str, Any]]]:
+def chain_scorer(task: str, cfg: Registration3DConfig) -> Dict[str, Any]:
+    """The best-of-K rows' scorer keywords: rigid with the fitness check, the chain whose pose
+    fits the views best (:func:`rigid_fitness_score`, the read-out's own solver); otherwise
+    the head's configured scorer."""
+    if task != "rigid3d" or cfg.fitness_candidates == 1:
+        return {}
+    scorer = functools.partial(
+        rigid_fitness_score, radius=cfg.ransac_tau, fitness_radius=cfg.fitness_radius,
+        hypotheses=cfg.ransac_iterations, candidates=cfg.fitness_candidates,
+    )  # fmt: skip
+    return {"scorer": scorer}
+
+
+def head_rows(task: str, cfg: Registration3DConfig) -> Dict[str, Tuple[int, Dict[str, Any]]]:
     """Row key -> (num_steps, sample_kwargs) of the rows that sample with the head."""
+    scorer = chain_scorer(task, cfg)
     return {
         "steps1": (1, {}),
         "stepsk": (cfg.steps, {}),
-        **{row: (cfg.steps, {"num_samples": k}) for row, k in BEST_OF.items()},
+        **{row: (cfg.steps, {**scorer, "num_samples": k}) for row, k in BEST_OF.items()},
         "warm": (cfg.warm_steps, {"init": "prior", "start_t": cfg.warm_start_t}),
     }
 
@@ -835,7 +852,7 @@ def evaluate_rows(
         results["host"] = _evaluate_host(task, host_alone, pairs, batches, cfg, seed, tick)
     if "backbone" in rows:
         results["backbone"] = _evaluate_host(task, joint_host, pairs, batches, cfg, seed, tick)
-    for row, (steps, sample_kwargs) in head_rows(cfg).items():
+    for row, (steps, sample_kwargs) in head_rows(task, cfg).items():
         if row not in rows:
             continue
         wrap(joint_host, "lepard", head, eval_mode="replace", num_steps=steps,
@@ -1180,7 +1197,8 @@ def main(args: Any) -> int:
     options = {"iterations": "iterations", "test_pairs": "test_pairs", "test_sets": "test_sets",
                "train_rotation": "train_rotation_deg", "host_frame": "host_frame",
                "host_features": "host_features",
-               "head_wrong_matches": "head_wrong_matches"}  # fmt: skip
+               "head_wrong_matches": "head_wrong_matches",
+               "fitness_candidates": "fitness_candidates"}  # fmt: skip
     overrides = {
         field: value for key, field in options.items()
         if (value := getattr(args, key, None)) is not None
