@@ -24,6 +24,7 @@ from diffreg_plugin.bench.hosts.lepard import make_lepard_batch
 from diffreg_plugin.bench.runners.registration3d import (
     TASKS,
     Registration3DConfig,
+    chain_scorer,
     make_config,
     pose_check,
     read_matches,
@@ -46,7 +47,7 @@ __all__ = [
 MIN_POINTS = 16
 
 #: Sampling chains per call by task (``register_clouds(samples=None)``): the best of 8 rigid
-#: chains by RANSAC inliers; one non-rigid chain (best of K did not help on that bench).
+#: chains by the fitness of their poses; one non-rigid chain (best of K did not help there).
 DEFAULT_SAMPLES = {"rigid3d": 8, "nonrigid3d": 1}
 
 
@@ -160,10 +161,11 @@ def register_clouds(
         checkpoint_path: a checkpoint with "host" and "head"; None = the shipped weights.
         steps: sampling steps (default: the config's ``steps``; with ``warm`` its warm steps).
         warm: warm-start from the host's own matrix (``warm_start_t``) instead of pure noise.
-        samples: K independent sampling chains, the best one by the head's consistency score
-            (``sample(..., num_samples=K)``: the benchmark's "best of K" rows); 1 = one chain;
-            None = :data:`DEFAULT_SAMPLES` (rigid 8: on the SO(3) bench best of 8 is above one
-            chain by 0.12-0.15 RR, at 1.2-1.6 times the time).
+        samples: K independent sampling chains, the best one by a consistency score
+            (``sample(..., num_samples=K)``: the benchmark's "best of K" rows; rigid: the
+            fitness of each chain's pose on the clouds, non-rigid: the head's); 1 = one chain;
+            None = :data:`DEFAULT_SAMPLES` (rigid 8: on the bunny scans best of 8 + ICP is
+            above one chain + ICP by 0.10-0.175 success, at about 4.5 times the time).
         refine: rigid: refine the RANSAC pose with point-to-point ICP (:func:`icp_refine`).
         fallback: rigid: ``"fpfh"`` also runs FPFH + RANSAC (+ ICP with ``refine``; needs
             open3d) and keeps whichever pose has the larger :func:`pose_overlap`; None = the
@@ -225,7 +227,7 @@ def register_clouds(
     kwargs: Dict[str, Any] = {"init": "prior", "start_t": cfg.warm_start_t} if warm else {}
     samples = DEFAULT_SAMPLES[task] if samples is None else check_int("samples", samples, 1)
     if samples > 1:
-        kwargs["num_samples"] = samples
+        kwargs.update(num_samples=samples, **chain_scorer(task, cfg))
     wrap(host, "lepard", head, eval_mode="replace", num_steps=int(k), sample_kwargs=kwargs,
          seed=seed, threshold=cfg.threshold)  # fmt: skip
     try:

@@ -120,6 +120,7 @@ __all__ = [
     "Registration3DConfig",
     "build_head",
     "build_host",
+    "chain_scorer",
     "collate",
     "format_table",
     "lepard_batch",
