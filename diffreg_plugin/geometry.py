@@ -326,7 +326,7 @@ def pose_fitness(src: Tensor, tgt: Tensor, R: Tensor, t: Tensor, radius: float) 
         moved = src[None] @ R[k : k + chunk].transpose(1, 2) + t[k : k + chunk, None, :]
         nearest = torch.cdist(moved, tgt[None].expand(len(moved), -1, -1)).amin(-1)
         shares.append((nearest <= radius).double().mean(-1))
-    return torch.cat(shares) if shares else torch.zeros(0, dtype=torch.float64)
+    return torch.cat(shares) if shares else torch.zeros(0, dtype=torch.float64, device=src.device)
 
 
 def _refit_on_inliers(
