@@ -145,17 +145,15 @@ def rigid_fitness_score(
     chains = B // len(clouds)
     scores = torch.zeros(B, dtype=torch.float64)
     for b in range(B):
-        src_cloud, tgt_cloud = clouds[b // chains]
+        views = tuple(view.cpu() for view in clouds[b // chains])
         keep = matched[b]
         R, t, inliers = ransac_procrustes(
             x[b, keep].detach().cpu(), y[b, keep].detach().cpu(), iterations=hypotheses,
-            tau=radius, generator=torch.Generator().manual_seed(int(seed)),
-            clouds=(src_cloud.cpu(), tgt_cloud.cpu()), candidates=candidates,
-            fitness_radius=fitness_radius,
+            tau=radius, generator=torch.Generator().manual_seed(int(seed)), clouds=views,
+            candidates=candidates, fitness_radius=fitness_radius,
         )  # fmt: skip
         if bool(inliers.any()):
-            scores[b] = pose_fitness(src_cloud.cpu(), tgt_cloud.cpu(), R[None], t[None],
-                                     fitness_radius)[0]  # fmt: skip
+            scores[b] = pose_fitness(*views, R[None], t[None], fitness_radius)[0]
     return scores.to(matrix.device)
 
 
