@@ -22,7 +22,7 @@ The adapter hooks ``coarse_matching`` (the name is configurable):
   ``pos0/pos1`` = ``data['s_pcd']`` / ``data['t_pcd']``, ``prior`` = the host's ``conf_matrix``
   (detached); the rotary codes travel in ``cond.extras['src_pe'/'tgt_pe']`` for heads that want
   them, and the views (``data['src_pcd_list']`` / ``['tgt_pcd_list']``, when present) in
-  ``cond.extras['clouds']`` for the ``rigid_fitness`` scorer;
+  ``cond.extras['clouds']`` for the ``rigid_fitness`` and ``flow_fitness`` scorers;
 - ground truth: ``data['coarse_matches']`` as a dense 0/1 (B, M, N) matrix; no key, no loss;
 - training: the diffusion loss is added to the loss module's ``'loss'`` and reported, detached,
   under ``'loss_diffreg'`` (wrap with ``loss_module=<the MatchMotionLoss instance>``: in
@@ -242,7 +242,7 @@ class LepardAdapter(Adapter):
         # an item with no valid point gives NaN in a -inf-masked dual softmax
         prior = torch.nan_to_num(prior, nan=0.0, posinf=0.0, neginf=0.0)
         extras = {k: a[k] for k in ("src_pe", "tgt_pe") if isinstance(a[k], Tensor)}
-        if "src_pcd_list" in data and "tgt_pcd_list" in data:  # the views, for rigid_fitness
+        if "src_pcd_list" in data and "tgt_pcd_list" in data:  # the views, for the fitness scorers
             extras["clouds"] = tuple(zip(data["src_pcd_list"], data["tgt_pcd_list"]))
         cond = MatchingCondition(
             feats0, feats1, mask0, mask1,

@@ -17,6 +17,7 @@ from __future__ import annotations
 import abc
 import contextvars
 import dataclasses
+import inspect
 from typing import Any, ClassVar, Mapping, NamedTuple, Optional
 
 import torch
@@ -44,8 +45,9 @@ from diffreg_plugin.geometry import mutual_max_mask
 from diffreg_plugin.losses import matchability_loss
 from diffreg_plugin.registry import DENOISERS, LOSSES, PROJECTIONS, SCORERS
 
-COMBINE = ("best", "mean")
-"""What ``sample(num_samples=K > 1)`` returns: the scorer's pick, or the mean of the chains."""
+COMBINE = ("best", "rows", "mean")
+"""What ``sample(num_samples=K > 1)`` returns: the scorer's pick, each row from the chain the
+scorer rates best for that row, or the mean of the chains."""
 
 # True while sample() runs its own loop (its x_t needs no finiteness read per step).
 _SAMPLING: contextvars.ContextVar[bool] = contextvars.ContextVar("diffreg_sampling", default=False)
@@ -185,7 +187,8 @@ class SampleOutput(NamedTuple):
     agreement: with ``num_samples=K > 1``: per entry, the share of the K chains whose hard
         matches (mutual maxima above the head's ``x0_threshold``) contain it, (B, M, N) in
         [0, 1]: a match-level confidence for ``extract_matches(..., confidence=)``; else None.
-    scores: with ``num_samples=K > 1``: each chain's hypothesis score, (B, K); else None.
+    scores: with ``num_samples=K > 1``: each chain's hypothesis score, (B, K) (with
+        ``combine="rows"`` its mean row score); else None.
     """
 
     matrix: Tensor
@@ -586,9 +589,12 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
                 agreement of the K chains and their scores.
             scorer: a registered scorer name or a callable ``(matrix, cond, *, threshold)
                 -> (B,)``; default ``config.scorer`` with ``config.scorer_options``.
-            combine: what K > 1 chains return: "best" (the chain the scorer picks) or "mean"
-                (the mean of the K chains' estimates, a Monte Carlo posterior mean; no scorer
-                runs and ``scores`` is None).
+            combine: what K > 1 chains return: "best" (the chain the scorer picks), "rows"
+                (each row from the chain the scorer rates best for that row: the scorer is
+                called with ``rows=True`` and returns (B, M), e.g. ``flow_fitness``; ``scores``
+                is then each chain's mean over the valid rows) or "mean" (the mean of the K
+                chains' estimates, a Monte Carlo posterior mean; no scorer runs and
+                ``scores`` is None).
 
         Returns:
             SampleOutput(matrix (B, M, N), timesteps (S,), trajectory or None, agreement and
@@ -606,7 +612,7 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
             raise ValueError(f"num_samples: expected an int >= 1, got {num_samples!r}")
         _check_choice("combine", combine, COMBINE)
-        score_fn = self._resolve_scorer(scorer)
+        score_fn = self._resolve_scorer(scorer, rows=combine == "rows")
         _require_generator(generator)
         if init is not None:
             check_tensor("init", init, (B, M, N), floating=True)
@@ -638,6 +644,18 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
                 trajectory = [step.reshape(B, K, M, N).mean(dim=1) for step in trajectory]
             return SampleOutput(matrix.reshape(B, K, M, N).mean(dim=1), timesteps, trajectory,
                                 agreement)  # fmt: skip
+        if combine == "rows":
+            row_scores = score_fn(matrix, chains).reshape(B, K, M).to(matrix.dtype)
+            pick = row_scores.argmax(dim=1)[:, None, :, None].expand(B, 1, M, N)
+
+            def assemble(x: Tensor) -> Tensor:  # row i of item b from chain pick[b, i]
+                return x.reshape(B, K, M, N).gather(1, pick)[:, 0]
+
+            valid = cond.mask0[:, None, :].to(matrix.dtype)
+            scores = (row_scores * valid).sum(-1) / valid.sum(-1).clamp_min(1)
+            if trajectory is not None:
+                trajectory = [assemble(step) for step in trajectory]
+            return SampleOutput(assemble(matrix), timesteps, trajectory, agreement, scores)
         scores = score_fn(matrix, chains).reshape(B, K).to(matrix.dtype)
         best = scores.argmax(dim=1) + torch.arange(B, device=matrix.device) * K
         if trajectory is not None:
@@ -755,7 +773,9 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
         ``config.scorer_options`` overrides them. None here."""
         return {}
 
-    def _resolve_scorer(self, scorer: Optional[Any]) -> Any:
+    def _resolve_scorer(self, scorer: Optional[Any], rows: bool = False) -> Any:
+        """``score(matrix, chains)`` of ``scorer`` (default: the configured one): (B,), or
+        (B, M) with ``rows`` (the scorer is called with ``rows=True``)."""
         if scorer is None:
             fn, options = self._scorer, {**self.scorer_defaults(), **self.config.scorer_options}
         elif isinstance(scorer, str):
@@ -768,15 +788,22 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
                 f"{type(scorer).__name__}"
             )
         threshold = self.config.x0_threshold
+        if rows:
+            if not _accepts_keyword(fn, "rows"):
+                name = scorer if isinstance(scorer, str) else getattr(fn, "__name__", "scorer")
+                raise ValueError(
+                    f"combine='rows': the scorer must give one score per row (a 'rows' "
+                    f"keyword), such as 'flow_fitness'; {name!r} does not"
+                )
+            options = {**options, "rows": True}
 
         def score(matrix: Tensor, cond: MatchingCondition) -> Tensor:
             value = fn(matrix, cond, threshold=threshold, **options)
-            if not isinstance(value, Tensor) or value.shape != (matrix.shape[0],):
+            shape = tuple(matrix.shape[:2]) if rows else (matrix.shape[0],)
+            if not isinstance(value, Tensor) or tuple(value.shape) != shape:
                 got = tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
-                raise ValueError(
-                    f"scorer: expected a ({matrix.shape[0]},) tensor (one score per chain), "
-                    f"got {got}"
-                )
+                what = "one score per row of each chain" if rows else "one score per chain"
+                raise ValueError(f"scorer: expected a {shape} tensor ({what}), got {got}")
             return value
 
         return score
@@ -791,6 +818,15 @@ class MatchingMatrixDenoiser(nn.Module, abc.ABC):
             raise ValueError(
                 f"t: timesteps must lie in [0, {T}), got [{int(t.min())}, {int(t.max())}]"
             )
+
+
+def _accepts_keyword(fn: Any, name: str) -> bool:
+    """Whether ``fn`` takes the keyword ``name`` (or any keyword)."""
+    try:
+        parameters = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):  # no signature to read (some builtins)
+        return False
+    return any(p.name == name or p.kind is p.VAR_KEYWORD for p in parameters)
 
 
 def _check_choice(name: str, value: Any, choices: tuple) -> None:

@@ -279,6 +279,22 @@ def build_parser() -> argparse.ArgumentParser:
         "views, the best kept (default 200; 1 = the inlier count alone decides)",
     )
     task.add_argument(
+        "--flow-fitness-radius",
+        type=_share,
+        default=None,
+        metavar="R",
+        help="nonrigid3d: best of K keeps the chain whose flow lays the source view closest to "
+        "the target view, distances truncated at R object diameters (default 0.05; 0 = the "
+        "head's isometry scorer)",
+    )
+    task.add_argument(
+        "--nonrigid-combine",
+        choices=("rows", "best"),
+        default=None,
+        help="nonrigid3d: best of K by that fit: each superpoint's row from the chain that fits "
+        "best around it (rows, default) or one chain per pair (best)",
+    )
+    task.add_argument(
         "--head-wrong-matches",
         type=_share,
         default=None,

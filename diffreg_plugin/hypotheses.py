@@ -22,6 +22,10 @@ what its read-out would return.
   ``src_pcd_list`` / ``tgt_pcd_list``).
 - ``isometry``: hard matches whose distances to their ``k`` nearest matched neighbours are
   kept within ``radius`` by the match (locally rigid, non-rigid motions); needs positions.
+- ``flow_fitness``: how closely each chain's flow (blended from its hard matches, the
+  non-rigid read-out's :func:`~diffreg_plugin.geometry.interpolate_flow`) lays the source
+  view onto the target view; needs the positions and ``cond.extras["clouds"]`` as
+  ``rigid_fitness`` does.
 """
 
 from __future__ import annotations
@@ -29,9 +33,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from diffreg_plugin._checks import check_int, check_positive
+from diffreg_plugin._checks import check_int, check_positive, check_tensor
 from diffreg_plugin.api import MatchingCondition
 from diffreg_plugin.geometry import (
+    interpolate_flow,
     mutual_max_mask,
     pose_fitness,
     ransac_procrustes,
@@ -39,7 +44,13 @@ from diffreg_plugin.geometry import (
 )
 from diffreg_plugin.registry import SCORERS
 
-__all__ = ["confidence_score", "rigid_inlier_score", "rigid_fitness_score", "isometry_score"]
+__all__ = [
+    "confidence_score",
+    "rigid_inlier_score",
+    "rigid_fitness_score",
+    "isometry_score",
+    "flow_fitness_score",
+]
 
 
 def _hard_partners(matrix: Tensor, cond: MatchingCondition, threshold: float, name: str):
@@ -53,6 +64,41 @@ def _hard_partners(matrix: Tensor, cond: MatchingCondition, threshold: float, na
     x = cond.pos0.to(dtype)
     y = torch.gather(cond.pos1.to(dtype), 1, j[..., None].expand(-1, -1, cond.pos1.shape[-1]))
     return matched, x, y
+
+
+def _item_views(cond: MatchingCondition, items: int, name: str) -> list:
+    """The (source cloud, target cloud) of each of ``items`` scored items, on the CPU.
+
+    ``cond.extras["clouds"]`` holds one pair per item of the condition before it was
+    repeated for the chains: with B items and C pairs, item b uses pair ``b // (B / C)``.
+    """
+    clouds = cond.extras.get("clouds")
+    if not isinstance(clouds, (tuple, list)) or not clouds:
+        raise ValueError(
+            f"scorer {name!r} needs cond.extras['clouds']: one (source cloud (P, 3), "
+            "target cloud (Q, 3)) pair per item"
+        )
+    if items % len(clouds):
+        raise ValueError(
+            f"cond.extras['clouds']: {len(clouds)} pairs do not divide the {items} items scored"
+        )
+    for c, pair in enumerate(clouds):
+        if not isinstance(pair, (tuple, list)) or len(pair) != 2:
+            raise ValueError(
+                f"cond.extras['clouds'][{c}]: expected a (source cloud, target cloud) pair, "
+                f"got {type(pair).__name__}"
+            )
+    views = [
+        tuple(
+            check_tensor(f"cond.extras['clouds'][{c}][{side}]", view, (None, 3), floating=True)
+            .detach()
+            .cpu()
+            for side, view in enumerate(pair)
+        )
+        for c, pair in enumerate(clouds)
+    ]
+    chains = items // len(clouds)
+    return [views[b // chains] for b in range(items)]
 
 
 @SCORERS.register("confidence")
@@ -127,25 +173,15 @@ def rigid_fitness_score(
     ``cond.extras["clouds"]`` holds one (source cloud (P, 3), target cloud (Q, 3)) pair per
     item of the condition before it was repeated for the chains: with B items and C clouds,
     item b uses clouds ``b // (B / C)``. The clouds are in the frame and units of
-    ``cond.pos0`` / ``pos1``. Runs on the CPU (one RANSAC per item).
+    ``cond.pos0`` / ``pos1``. Runs on the CPU (one RANSAC per item). Without the views use
+    ``rigid_inliers``.
     """
     radius = check_positive("radius", radius)
-    clouds = cond.extras.get("clouds")
-    if not isinstance(clouds, (tuple, list)) or not clouds:
-        raise ValueError(
-            "scorer 'rigid_fitness' needs cond.extras['clouds']: one (source cloud (P, 3), "
-            "target cloud (Q, 3)) pair per item (use 'rigid_inliers' without the views)"
-        )
+    item_views = _item_views(cond, matrix.shape[0], "rigid_fitness")
     matched, x, y = _hard_partners(matrix, cond, threshold, "rigid_fitness")
     B = x.shape[0]
-    if B % len(clouds):
-        raise ValueError(
-            f"cond.extras['clouds']: {len(clouds)} pairs do not divide the {B} items scored"
-        )
-    chains = B // len(clouds)
     scores = torch.zeros(B, dtype=torch.float64)
-    for b in range(B):
-        views = tuple(view.cpu() for view in clouds[b // chains])
+    for b, views in enumerate(item_views):
         keep = matched[b]
         R, t, inliers = ransac_procrustes(
             x[b, keep].detach().cpu(), y[b, keep].detach().cpu(), iterations=hypotheses,
@@ -188,3 +224,79 @@ def isometry_score(
     kept = ((near.values - torch.gather(d1, 2, near.indices)).abs() < radius) & real
     good = matched & (2 * kept.sum(-1) > real.sum(-1)) & real.any(-1)
     return good.sum(-1).to(x.dtype)
+
+
+@SCORERS.register("flow_fitness")
+def flow_fitness_score(
+    matrix: Tensor,
+    cond: MatchingCondition,
+    *,
+    threshold: float = 0.1,
+    radius: float = 0.05,
+    k: int = 3,
+    points: int = 2048,
+    rows: bool = False,
+    neighbours: int = 16,
+) -> Tensor:
+    """How closely each item's flow lays the source view onto the target view, in [0, 1].
+
+    The item's hard matches are the anchors of its flow. Up to ``points`` source-view points
+    (an even stride over the cloud) move by the flow blended from their ``k`` nearest anchors
+    (:func:`~diffreg_plugin.geometry.interpolate_flow`, the non-rigid read-out), and each
+    scores ``max(0, 1 - d / radius)`` with ``d`` its distance to the nearest target-view point
+    (one minus a chamfer distance truncated at ``radius``, over ``radius``). A wrong anchor
+    drags its neighbourhood off the target surface. An item without hard matches scores 0.
+
+    Returns (B,): the mean over the points. With ``rows`` (``sample(combine="rows")``),
+    (B, M): row i scores the points nearest to one of the ``neighbours`` valid source
+    superpoints (``cond.pos0``) nearest to superpoint i, so that each row can be taken from
+    the chain whose flow fits best around it; invalid rows score 0.
+
+    ``cond.extras["clouds"]`` as for :func:`rigid_fitness_score`; ``radius`` in the units of
+    the clouds. Runs on the CPU, in chunks of about 4 M distances.
+    """
+    radius = check_positive("radius", radius)
+    k = check_int("k", k)
+    points = check_int("points", points)
+    neighbours = check_int("neighbours", neighbours)
+    item_views = _item_views(cond, matrix.shape[0], "flow_fitness")
+    matched, x, y = _hard_partners(matrix, cond, threshold, "flow_fitness")
+    B, M, _ = x.shape
+    scores = torch.zeros((B, M) if rows else (B,), dtype=torch.float64)
+    for b, (src, tgt) in enumerate(item_views):
+        keep = matched[b].cpu()
+        if not bool(keep.any()) or len(src) == 0 or len(tgt) == 0:
+            continue
+        query = src[:: -(-len(src) // points)].double()
+        xb, yb = x[b].detach().cpu().double(), y[b].detach().cpu().double()
+        moved = query + interpolate_flow(xb[keep], yb[keep], query, k=k)
+        chunk = max(1, 4_000_000 // len(tgt))
+        nearest = torch.cat(
+            [
+                torch.cdist(moved[i : i + chunk], tgt.double()).amin(-1)
+                for i in range(0, len(moved), chunk)
+            ]
+        )
+        fit = (1.0 - nearest / radius).clamp_min(0.0)
+        scores[b] = (
+            _row_means(fit, query, xb, cond.mask0[b].cpu(), neighbours) if rows else fit.mean()
+        )
+    return scores.to(matrix.device)
+
+
+def _row_means(
+    values: Tensor, query: Tensor, pos: Tensor, valid: Tensor, neighbours: int
+) -> Tensor:
+    """(M,): per source superpoint, the mean of ``values`` (P,) over the query points (P, 3)
+    whose nearest valid superpoint is one of its ``neighbours`` nearest valid superpoints."""
+    M = len(pos)
+    out = torch.zeros(M, dtype=torch.float64)
+    rows = valid.nonzero().squeeze(1)
+    if len(rows) == 0:
+        return out
+    cell = torch.cdist(query, pos[rows]).argmin(-1)  # each query point's superpoint
+    sums = torch.zeros(len(rows), dtype=torch.float64).index_add_(0, cell, values)
+    counts = torch.bincount(cell, minlength=len(rows)).double()
+    near = torch.cdist(pos[rows], pos[rows]).topk(min(neighbours, len(rows)), largest=False)
+    out[rows] = sums[near.indices].sum(-1) / counts[near.indices].sum(-1).clamp_min(1)
+    return out

@@ -14,6 +14,7 @@ from diffreg_plugin.apps import register as register_app
 from diffreg_plugin.bench.data import pairs3d as data3d
 from diffreg_plugin.bench.hosts.lepard import make_lepard_batch
 from diffreg_plugin.bench.runners import registration3d as r3d
+from diffreg_plugin.hypotheses import flow_fitness_score, rigid_fitness_score
 
 # The tiniest benchmark: seconds per task.
 NO_MATCHES = ("IR", "hits", "FMR", "matches")  # FPFH + RANSAC reports no correspondences
@@ -128,6 +129,29 @@ def test_cli_passes_budget_options(monkeypatch):
         cli.build_parser().parse_args(["bench", "rigid3d", "--fitness-candidates", "0"])
     with pytest.raises(ValueError, match="fitness_radius"):
         r3d.make_config(fitness_radius=0.0)
+    args = cli.build_parser().parse_args(["bench", "nonrigid3d", "--flow-fitness-radius", "0"])
+    assert r3d.main(args) == 0 and seen["flow_fitness_radius"] == 0.0
+    with pytest.raises(ValueError, match="flow_fitness_radius"):
+        r3d.make_config(flow_fitness_radius=-0.1)
+    args = cli.build_parser().parse_args(["bench", "nonrigid3d", "--nonrigid-combine", "best"])
+    assert r3d.main(args) == 0 and seen["nonrigid_combine"] == "best"
+    with pytest.raises(ValueError, match="nonrigid_combine"):
+        r3d.make_config(nonrigid_combine="mean")
+
+
+def test_chain_scorer_reads_the_views():
+    cfg = r3d.make_config()
+    rigid, nonrigid = r3d.chain_scorer("rigid3d", cfg), r3d.chain_scorer("nonrigid3d", cfg)
+    assert rigid["scorer"].func is rigid_fitness_score
+    assert nonrigid["scorer"].func is flow_fitness_score
+    assert nonrigid["scorer"].keywords == {"radius": cfg.flow_fitness_radius}
+    assert nonrigid["combine"] == "rows" and "combine" not in rigid
+    one = r3d.chain_scorer("nonrigid3d", cfg.replace(nonrigid_combine="best"))
+    assert one["combine"] == "best"
+    assert r3d.row_labels("nonrigid3d", cfg)["best4"] == "Diff-Reg(rows of 4, 4 steps)"
+    assert r3d.row_labels("rigid3d", cfg)["best4"] == "Diff-Reg(best of 4, 4 steps)"
+    assert r3d.chain_scorer("nonrigid3d", cfg.replace(flow_fitness_radius=0.0)) == {}
+    assert r3d.chain_scorer("rigid3d", cfg.replace(fitness_candidates=1)) == {}
 
 
 def test_config_and_task_errors():

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 
 import pytest
 import torch
@@ -13,7 +14,12 @@ import diffreg_plugin as drp
 from diffreg_plugin.api import MatchingCondition, create_denoiser
 from diffreg_plugin.diffusion import DDIMSampler, NoiseSchedule, inject_wrong_matches, q_sample
 from diffreg_plugin.heads.points3d import Deformable3DConfig
-from diffreg_plugin.hypotheses import isometry_score, rigid_fitness_score, rigid_inlier_score
+from diffreg_plugin.hypotheses import (
+    flow_fitness_score,
+    isometry_score,
+    rigid_fitness_score,
+    rigid_inlier_score,
+)
 
 
 def small_head(name="generic", **overrides):
@@ -398,6 +404,94 @@ def test_rigid_fitness_prefers_the_chain_whose_pose_fits_the_views():
     two = dataclasses.replace(pair, extras={"clouds": cond.extras["clouds"] * 2})
     with pytest.raises(ValueError, match="do not divide"):
         rigid_fitness_score(chains, two, **options)
+
+
+def test_flow_fitness_prefers_the_chain_whose_flow_lays_the_views_on_each_other():
+    g = torch.Generator().manual_seed(0)
+    flat = torch.rand(400, 2, generator=g, dtype=torch.float64)
+    cloud = torch.cat([flat, torch.zeros(400, 1, dtype=torch.float64)], 1)  # a surface patch
+
+    def bend(p):  # a smooth non-rigid motion
+        return p + 0.1 * torch.stack([0 * p[:, 0], 0 * p[:, 1], torch.sin(3 * p[:, 0])], 1)
+
+    x = cloud[::10]  # 40 superpoints of the source view
+    y = torch.cat([bend(x), bend(x).flip(0)])  # true partners, then a reversed copy
+    views = ((cloud, bend(cloud)),)
+    cond = MatchingCondition(torch.zeros(1, 40, 4), torch.zeros(1, 80, 4), pos0=x[None],
+                             pos1=y[None], extras={"clouds": views})  # fmt: skip
+    true, wrong = torch.zeros(1, 40, 80), torch.zeros(1, 40, 80)
+    true[0, torch.arange(40), torch.arange(40)] = 1
+    wrong[0, torch.arange(40), torch.arange(40)] = 1
+    wrong[0, :10, :10] = 0
+    wrong[0, torch.arange(10), 40 + torch.arange(10)] = 1  # 10 anchors to far-away partners
+    chains = torch.cat([true, wrong, torch.zeros(1, 40, 80)])
+    scores = flow_fitness_score(chains, cond.repeat_items(3), threshold=0.5, radius=0.05)
+    assert scores.dtype == torch.float64 and scores[0] > 0.8 and scores[0] > scores[1] + 0.1
+    assert scores[2] == 0  # no match, no flow
+    # a translation seen through one anchor lays every point exactly on the target
+    shift = MatchingCondition(torch.zeros(1, 1, 4), torch.zeros(1, 1, 4), pos0=x[None, :1],
+                              pos1=x[None, :1] + 0.3,
+                              extras={"clouds": ((cloud, cloud + 0.3),)})  # fmt: skip
+    one = flow_fitness_score(torch.ones(1, 1, 1), shift, threshold=0.5, points=7)
+    assert torch.allclose(one, torch.ones(1, dtype=torch.float64))
+    with pytest.raises(ValueError, match="clouds"):
+        flow_fitness_score(chains, dataclasses.replace(cond, extras={}).repeat_items(3))
+    bad = dataclasses.replace(cond, extras={"clouds": ((cloud, cloud[:, :2]),)})
+    with pytest.raises(ValueError, match=re.escape("cond.extras['clouds'][0][1]")):
+        flow_fitness_score(chains, bad.repeat_items(3))
+    with pytest.raises(ValueError, match="pair"):
+        flow_fitness_score(chains, dataclasses.replace(cond, extras={"clouds": (cloud,)}))
+    with pytest.raises(ValueError, match="points"):
+        flow_fitness_score(chains, cond.repeat_items(3), points=0)
+
+
+def test_flow_fitness_rows_score_each_rows_neighbourhood():
+    g = torch.Generator().manual_seed(1)
+    flat = torch.rand(600, 2, generator=g, dtype=torch.float64)
+    cloud = torch.cat([flat, torch.zeros(600, 1, dtype=torch.float64)], 1)
+    x = cloud[::10]  # 60 superpoints
+    left = x[:, 0] < 0.3
+    far = x + torch.tensor([0.0, 0.0, 0.5], dtype=torch.float64)
+    y = torch.cat([x, far])
+    mask0 = torch.ones(1, 60, dtype=torch.bool)
+    mask0[0, -1] = False  # a padded row scores 0
+    views = ((cloud, cloud),)
+    cond = MatchingCondition(torch.zeros(1, 60, 4), torch.zeros(1, 120, 4), mask0=mask0,
+                             pos0=x[None], pos1=y[None], extras={"clouds": views})  # fmt: skip
+    good, bad = torch.zeros(1, 60, 120), torch.zeros(1, 60, 120)
+    good[0, torch.arange(60), torch.arange(60)] = 1
+    bad[0, torch.arange(60), torch.where(left, 60 + torch.arange(60), torch.arange(60))] = 1
+    chains = torch.cat([good, bad])
+    rows = flow_fitness_score(chains, cond.repeat_items(2), threshold=0.5, rows=True, neighbours=4)
+    assert rows.shape == (2, 60) and rows[:, -1].eq(0).all()
+    assert (rows[0, :-1] > 0.99).all()  # identity flow onto the same cloud
+    assert (rows[1, left] < 0.5).all() and (rows[1, ~left & (x[:, 0] > 0.6)][:-1] > 0.99).all()
+
+
+def test_rows_combine_takes_each_row_from_the_chain_its_score_prefers():
+    head = small_head()
+    cond = make_cond(M=6, N=5)
+    seen = {}
+
+    def by_row(matrix, cond, *, threshold, rows=False):
+        seen["chains"] = matrix.clone()
+        # chain k of an item scores row i highest when k == i % 3
+        k = torch.arange(matrix.shape[0])[:, None] % 3
+        return (k == torch.arange(matrix.shape[1])[None] % 3).to(matrix.dtype)
+
+    out = head.sample(cond, 2, num_samples=3, scorer=by_row, combine="rows",
+                      return_trajectory=True)  # fmt: skip
+    chains = seen["chains"].reshape(2, 3, 6, 5)
+    for i in range(6):
+        torch.testing.assert_close(out.matrix[:, i], chains[:, i % 3, i])
+    torch.testing.assert_close(out.trajectory[-1], out.matrix)
+    assert out.scores.shape == (2, 3) and out.agreement.shape == (2, 6, 5)
+    torch.testing.assert_close(out.scores, torch.full((2, 3), 2 / 6))
+    with pytest.raises(ValueError, match="'rows' keyword.*'confidence'"):
+        head.sample(cond, 1, num_samples=2, scorer="confidence", combine="rows")
+    with pytest.raises(ValueError, match=r"expected a \(4, 6\) tensor"):
+        head.sample(cond, 1, num_samples=2, combine="rows",
+                    scorer=lambda m, c, *, threshold, rows: m.sum((1, 2)))  # fmt: skip
 
 
 def test_rigid3d_best_of_k_uses_the_voxel_size_radius():

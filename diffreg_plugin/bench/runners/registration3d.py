@@ -18,8 +18,10 @@ Diff-Reg(steps=1)      that host with the head sampling from noise, 1 step (eval
 Diff-Reg(steps=k)      the same with k steps
 Diff-Reg(best of K)    K = 4, 8 chains of k steps sampled at once
                        (``sample_kwargs={"num_samples": K}``); a scorer keeps one
-                       (rigid: the fitness of the chain's pose on the views,
-                       :func:`chain_scorer`; non-rigid: the head's, local isometry)
+                       (:func:`chain_scorer`; rigid: the fitness of the chain's pose
+                       on the views; non-rigid: each superpoint's row from the chain
+                       whose flow lays the source view closest to the target view
+                       around it, ``combine="rows"``)
 Diff-Reg(warm ...)     the head warm-started from the host's own matrix noised to t
                        (``sample_kwargs={"init": "prior", "start_t": t}``), a few steps
 classical baseline     rigid: FPFH + RANSAC + ICP (Open3D); non-rigid: CPD (pycpd)
@@ -109,7 +111,7 @@ from diffreg_plugin.bench.reporting import (
 from diffreg_plugin.bench.training import warmup_cosine
 from diffreg_plugin.config import Config
 from diffreg_plugin.geometry import extract_matches, icp_refine, interpolate_flow, ransac_procrustes
-from diffreg_plugin.hypotheses import rigid_fitness_score
+from diffreg_plugin.hypotheses import flow_fitness_score, rigid_fitness_score
 from diffreg_plugin.wrap import unwrap, wrap
 
 __all__ = [
@@ -197,6 +199,11 @@ class Registration3DConfig(Config):
     fitness_candidates, fitness_radius: the hypotheses with the most inliers that the solver
     shortlists and refits, and the distance at which it then scores each on the full views
     (:func:`~diffreg_plugin.geometry.pose_fitness`); 1 = the inlier count alone decides.
+    flow_fitness_radius: non-rigid best of K: the truncation distance of
+    :func:`~diffreg_plugin.hypotheses.flow_fitness_score`, the rows' scorer; 0 = the head's
+    own scorer (``isometry``, one chain per pair).
+    nonrigid_combine: non-rigid best of K with that scorer: "rows" (each superpoint's row from
+    the chain whose flow fits best around it) or "best" (one chain per pair).
     icp: refine the learned rows' RANSAC poses with point-to-point ICP on the full views
     (:func:`icp_refine`, as ``diffreg register`` does; the classical baseline always has ICP).
     fpfh_voxel: the FPFH baseline's voxel size. cpd_max_points, cpd_iterations: CPD's caps.
@@ -236,6 +243,8 @@ class Registration3DConfig(Config):
     ransac_tau: float = 0.08
     fitness_candidates: int = 200
     fitness_radius: float = 0.02
+    flow_fitness_radius: float = 0.05
+    nonrigid_combine: str = "rows"
     icp: bool = False
     fpfh_voxel: float = 0.03
     cpd_max_points: int = 256
@@ -278,6 +287,14 @@ class Registration3DConfig(Config):
                      "fpfh_voxel"):  # fmt: skip
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected a number > 0, got {getattr(self, name)!r}")
+        if not self.flow_fitness_radius >= 0:
+            raise ValueError(
+                f"flow_fitness_radius: expected a number >= 0, got {self.flow_fitness_radius!r}"
+            )
+        if self.nonrigid_combine not in ("best", "rows"):
+            raise ValueError(
+                f"nonrigid_combine: expected 'best' or 'rows', got {self.nonrigid_combine!r}"
+            )
         if not 0.0 <= self.threshold < 1.0:
             raise ValueError(f"threshold: expected a number in [0, 1), got {self.threshold!r}")
         if not isinstance(self.test_sets, tuple):
@@ -367,6 +384,11 @@ def thresholds(task: str) -> Dict[str, Any]:
     }
 
 
+def _best_of(task: str, cfg: Registration3DConfig) -> str:
+    rows = chain_scorer(task, cfg).get("combine") == "rows"
+    return "rows of" if rows else "best of"
+
+
 def row_labels(task: str, cfg: Registration3DConfig) -> Dict[str, str]:
     """Printed label of each row key of :data:`ROWS`."""
     return {
@@ -374,7 +396,10 @@ def row_labels(task: str, cfg: Registration3DConfig) -> Dict[str, str]:
         "backbone": "Diff-Reg(backbone)",
         "steps1": "Diff-Reg(steps=1)",
         "stepsk": f"Diff-Reg(steps={cfg.steps})",
-        **{row: f"Diff-Reg(best of {k}, {cfg.steps} steps)" for row, k in BEST_OF.items()},
+        **{
+            row: f"Diff-Reg({_best_of(task, cfg)} {k}, {cfg.steps} steps)"
+            for row, k in BEST_OF.items()
+        },  # fmt: skip
         "warm": f"Diff-Reg(warm t={cfg.warm_start_t}, {cfg.warm_steps} steps)",
         "baseline": "FPFH+RANSAC+ICP" if task == "rigid3d" else "CPD (non-rigid)",
     }
@@ -808,9 +833,17 @@ def _step_costs(models: Dict[str, Tuple[torch.nn.Module, Any]], batch: dict, rou
 
 
 def chain_scorer(task: str, cfg: Registration3DConfig) -> Dict[str, Any]:
-    """The best-of-K rows' scorer keywords: rigid with the fitness check, the chain whose pose
-    fits the views best (:func:`rigid_fitness_score`, the read-out's own solver); otherwise
-    the head's configured scorer."""
+    """The best-of-K rows' scorer keywords, the views read from ``cond.extras["clouds"]``.
+
+    Rigid with the fitness check: the chain whose pose (the read-out's own solver) fits the
+    views best (:func:`rigid_fitness_score`). Non-rigid: by how closely the flow lays the
+    source view on the target view (:func:`flow_fitness_score`), each superpoint's row from
+    the chain that fits best around it (``nonrigid_combine="rows"``) or one chain per pair.
+    ``fitness_candidates`` 1 / ``flow_fitness_radius`` 0: the head's configured scorer.
+    """
+    if task == "nonrigid3d" and cfg.flow_fitness_radius > 0:
+        scorer = functools.partial(flow_fitness_score, radius=cfg.flow_fitness_radius)
+        return {"scorer": scorer, "combine": cfg.nonrigid_combine}
     if task != "rigid3d" or cfg.fitness_candidates == 1:
         return {}
     scorer = functools.partial(
@@ -1199,7 +1232,9 @@ def main(args: Any) -> int:
                "train_rotation": "train_rotation_deg", "host_frame": "host_frame",
                "host_features": "host_features",
                "head_wrong_matches": "head_wrong_matches",
-               "fitness_candidates": "fitness_candidates"}  # fmt: skip
+               "fitness_candidates": "fitness_candidates",
+               "flow_fitness_radius": "flow_fitness_radius",
+               "nonrigid_combine": "nonrigid_combine"}  # fmt: skip
     overrides = {
         field: value for key, field in options.items()
         if (value := getattr(args, key, None)) is not None
