@@ -399,7 +399,7 @@ def row_labels(task: str, cfg: Registration3DConfig) -> Dict[str, str]:
         **{
             row: f"Diff-Reg({_best_of(task, cfg)} {k}, {cfg.steps} steps)"
             for row, k in BEST_OF.items()
-        },  # fmt: skip
+        },
         "warm": f"Diff-Reg(warm t={cfg.warm_start_t}, {cfg.warm_steps} steps)",
         "baseline": "FPFH+RANSAC+ICP" if task == "rigid3d" else "CPD (non-rigid)",
     }
