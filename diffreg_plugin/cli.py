@@ -379,8 +379,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_int,
         default=None,
         metavar="K",
-        help="draw K sampling chains and keep the most consistent one (default: 8 rigid, "
-        "1 non-rigid)",
+        help="draw K sampling chains and keep the most consistent (rigid: one chain; "
+        "non-rigid: each region from the chain that fits best there; default 8)",
     )
     register.add_argument(
         "--no-icp", action="store_true", help="rigid: keep the RANSAC pose (no ICP refinement)"

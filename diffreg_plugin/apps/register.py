@@ -47,8 +47,9 @@ __all__ = [
 MIN_POINTS = 16
 
 #: Sampling chains per call by task (``register_clouds(samples=None)``): the best of 8 rigid
-#: chains by the fitness of their poses; one non-rigid chain (best of K did not help there).
-DEFAULT_SAMPLES = {"rigid3d": 8, "nonrigid3d": 1}
+#: chains by the fitness of their poses; non-rigid, each superpoint's row from the best-fitting
+#: of 8 chains (NFMR +0.012 over one chain on 300 benchmark pairs, at 3.5 times the time).
+DEFAULT_SAMPLES = {"rigid3d": 8, "nonrigid3d": 8}
 
 
 def shipped_weights(task: str) -> Path:
@@ -161,11 +162,12 @@ def register_clouds(
         checkpoint_path: a checkpoint with "host" and "head"; None = the shipped weights.
         steps: sampling steps (default: the config's ``steps``; with ``warm`` its warm steps).
         warm: warm-start from the host's own matrix (``warm_start_t``) instead of pure noise.
-        samples: K independent sampling chains, the best one by a consistency score
+        samples: K independent sampling chains combined by a consistency score
             (``sample(..., num_samples=K)``: the benchmark's "best of K" rows; rigid: the
-            fitness of each chain's pose on the clouds, non-rigid: the head's); 1 = one chain;
-            None = :data:`DEFAULT_SAMPLES` (rigid 8: on the bunny scans best of 8 + ICP is
-            above one chain + ICP by 0.10-0.175 success, at about 4.5 times the time).
+            chain whose pose fits the clouds best; non-rigid: each superpoint's row from the
+            chain whose flow fits the target best around it); 1 = one chain;
+            None = :data:`DEFAULT_SAMPLES` (8: on the bunny scans best of 8 + ICP is above
+            one chain + ICP by 0.10-0.175 success, at about 4.5 times the time).
         refine: rigid: refine the RANSAC pose with point-to-point ICP (:func:`icp_refine`).
         fallback: rigid: ``"fpfh"`` also runs FPFH + RANSAC (+ ICP with ``refine``; needs
             open3d) and keeps whichever pose has the larger :func:`pose_overlap`; None = the
