@@ -276,7 +276,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="N",
         help="rigid3d: RANSAC hypotheses with the most inliers that are then scored on the full "
-        "views, the best kept (default 200; 1 = the inlier count alone decides)",
+        "views, the best kept (default 1000; 1 = the inlier count alone decides)",
+    )
+    task.add_argument(
+        "--fitness-refit",
+        action="store_true",
+        help="rigid3d: refit those hypotheses on their inliers before the check (the earlier "
+        "solver, with --fitness-candidates 200)",
     )
     task.add_argument(
         "--flow-fitness-radius",

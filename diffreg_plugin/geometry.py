@@ -364,8 +364,11 @@ def ransac_procrustes(
     generator: Optional[torch.Generator] = None,
     clouds: Optional[tuple[Tensor, Tensor]] = None,
     fitness_radius: float = 0.02,
-    candidates: int = 200,
+    candidates: int = 1000,
     fitness_points: int = 256,
+    coarse_points: int = 64,
+    finalists: int = 50,
+    refit: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """A rigid pose from putative correspondences: RANSAC over 3-point Procrustes hypotheses.
 
@@ -374,11 +377,15 @@ def ransac_procrustes(
     correspondences within ``tau`` wins (degenerate triplets count none), then its inliers are
     refitted ``refine`` times (inliers recomputed after each fit).
 
-    With ``clouds``, the inlier count only shortlists: the ``candidates`` hypotheses with the
-    most inliers are refitted, and the one whose moved source cloud has the largest
-    :func:`pose_fitness` at ``fitness_radius`` wins (ties: more inliers). Coarse matches that
+    With ``clouds``, the inlier count only shortlists: of the ``candidates`` hypotheses with
+    the most inliers (at least 3), the one whose moved source cloud has the largest
+    :func:`pose_fitness` at ``fitness_radius`` wins, returned as drawn. Coarse matches that
     miss their true partner by a neighbour or two often agree on a slightly wrong pose, which
     then gathers more inliers than the true one; the clouds themselves tell the two apart.
+    Refitting the candidates on their inliers first (``refit``) pulls a right hypothesis
+    towards that wrong consensus: measured on the rigid benchmark it loses 0.13 RR on
+    3DMatch-like pairs. To stay cheap the check runs twice: every candidate on
+    ``coarse_points`` source points, then the ``finalists`` best on ``fitness_points``.
 
     Args:
         src: (K, 3) source points of the correspondences.
@@ -390,8 +397,14 @@ def ransac_procrustes(
         clouds: optional (source cloud (P, 3), target cloud (Q, 3)), the full views in the
             frame and unit of ``src`` / ``tgt``.
         fitness_radius: distance of :func:`pose_fitness`, unit of the points.
-        candidates: hypotheses shortlisted for the fitness check (>= 1).
-        fitness_points: source-cloud points that the check uses (evenly spaced in index).
+        candidates: hypotheses shortlisted for the fitness check (>= 1; 1 = the inlier count
+            alone decides, as without ``clouds``).
+        fitness_points: source-cloud points of the final check (evenly spaced in index).
+        coarse_points: source-cloud points of the first pass (0 = no first pass: every
+            candidate gets the final check).
+        finalists: candidates that the first pass sends to the final check (>= 1).
+        refit: refit each candidate on its inliers (``refine`` rounds) before the check, and
+            return the refitted pose.
 
     Returns:
         (R (3, 3), t (3,), inliers (K,) bool) with ``tgt ~= src @ R.T + t``. With fewer than 3
@@ -404,6 +417,10 @@ def ransac_procrustes(
     refine = check_int("refine", refine, low=0)
     candidates = check_int("candidates", candidates)
     fitness_points = check_int("fitness_points", fitness_points)
+    coarse_points = check_int("coarse_points", coarse_points, low=0)
+    finalists = check_int("finalists", finalists)
+    if not isinstance(refit, bool):
+        raise ValueError(f"refit: expected a bool, got {refit!r}")
     tau = check_positive("tau", tau)
     fitness_radius = check_positive("fitness_radius", fitness_radius)
     if clouds is not None:
@@ -427,18 +444,30 @@ def ransac_procrustes(
     order = count.argsort(descending=True, stable=True)
     if int(count[order[0]]) < 3:
         return eye, tgt.mean(0) - src.mean(0), none
-    shortlist = order[: candidates if clouds is not None else 1]
+    checked = clouds is not None and candidates > 1
+    shortlist = order[: candidates if checked else 1]
     shortlist = shortlist[count[shortlist] >= 3]
-    R, t, inliers = _refit_on_inliers(
-        src, tgt, fit.R[shortlist], fit.t[shortlist], close[shortlist], tau, refine
-    )  # fmt: skip
+    R, t, inliers = fit.R[shortlist], fit.t[shortlist], close[shortlist]
+    if refit or not checked:
+        R, t, inliers = _refit_on_inliers(src, tgt, R, t, inliers, tau, refine)
     best = 0
-    if clouds is not None and len(shortlist) > 1:
-        cloud = clouds[0].detach()
-        if len(cloud) > fitness_points:
-            cloud = cloud[torch.linspace(0, len(cloud) - 1, fitness_points).round().long()]
-        best = int(pose_fitness(cloud, clouds[1], R, t, fitness_radius).argmax())
+    if checked and len(shortlist) > 1:
+        cloud = _even_subset(clouds[0].detach(), fitness_points)
+        keep = torch.arange(len(shortlist))
+        if 0 < coarse_points < len(cloud) and finalists < len(keep):
+            rough = pose_fitness(
+                _even_subset(cloud, coarse_points), clouds[1], R, t, fitness_radius
+            )
+            keep = rough.argsort(descending=True, stable=True)[:finalists]
+        best = int(keep[pose_fitness(cloud, clouds[1], R[keep], t[keep], fitness_radius).argmax()])
     return R[best], t[best], inliers[best]
+
+
+def _even_subset(points: Tensor, count: int) -> Tensor:
+    """At most ``count`` of ``points`` (P, D), evenly spaced in index."""
+    if len(points) <= count:
+        return points
+    return points[torch.linspace(0, len(points) - 1, count).round().long()]
 
 
 def icp_refine(

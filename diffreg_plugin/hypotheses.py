@@ -158,14 +158,16 @@ def rigid_fitness_score(
     radius: float = 0.08,
     fitness_radius: float = 0.02,
     hypotheses: int = 1000,
-    candidates: int = 200,
+    candidates: int = 1000,
+    refit: bool = False,
     seed: int = 0,
 ) -> Tensor:
     """The fitness on the full views of each item's rigid pose, (B,) float64 in [0, 1].
 
     Each item's hard matches go through :func:`~diffreg_plugin.geometry.ransac_procrustes`
     with the views (``hypotheses`` triplets, inlier distance ``radius``, ``candidates``
-    re-scored at ``fitness_radius``; the triplets from a private generator seeded with
+    re-scored at ``fitness_radius``, refitted first with ``refit``; the triplets from a
+    private generator seeded with
     ``seed``); the item scores the :func:`~diffreg_plugin.geometry.pose_fitness` of the pose
     it returns, 0 when no pose is found. So a chain is judged by the pose its read-out gives:
     inlier counts favour chains whose near-miss matches agree on a slightly wrong pose.
@@ -186,7 +188,7 @@ def rigid_fitness_score(
         R, t, inliers = ransac_procrustes(
             x[b, keep].detach().cpu(), y[b, keep].detach().cpu(), iterations=hypotheses,
             tau=radius, generator=torch.Generator().manual_seed(int(seed)), clouds=views,
-            candidates=candidates, fitness_radius=fitness_radius,
+            candidates=candidates, fitness_radius=fitness_radius, refit=refit,
         )  # fmt: skip
         if bool(inliers.any()):
             scores[b] = pose_fitness(*views, R[None], t[None], fitness_radius)[0]

@@ -125,6 +125,9 @@ def test_cli_passes_budget_options(monkeypatch):
         cli.build_parser().parse_args(["bench", "rigid3d", "--head-wrong-matches", "1.5"])
     args = cli.build_parser().parse_args(["bench", "rigid3d", "--fitness-candidates", "1"])
     assert r3d.main(args) == 0 and seen["fitness_candidates"] == 1
+    assert "fitness_refit" not in seen
+    args = cli.build_parser().parse_args(["bench", "rigid3d", "--fitness-refit"])
+    assert r3d.main(args) == 0 and seen["fitness_refit"] is True
     with pytest.raises(SystemExit):
         cli.build_parser().parse_args(["bench", "rigid3d", "--fitness-candidates", "0"])
     with pytest.raises(ValueError, match="fitness_radius"):
@@ -238,6 +241,34 @@ def test_ransac_procrustes_lets_the_clouds_pick_among_the_most_supported_poses()
             geometry.ransac_procrustes(src, tgt, clouds=clouds, **{name: bad})
     with pytest.raises(ValueError, match="tgt"):
         geometry.ransac_procrustes(src, tgt[:5])
+
+
+def test_ransac_procrustes_returns_the_checked_hypothesis_as_drawn():
+    """Near-miss matches within tau of the true pose pull a refit towards their drifted pose;
+    scored as drawn, the hypothesis of three true matches is the true pose exactly."""
+    g = torch.Generator().manual_seed(2)
+    cloud = torch.rand(400, 3, generator=g, dtype=torch.float64)
+    R, t = _rotation(30.0), torch.tensor([0.1, 0.2, -0.1], dtype=torch.float64)
+    R_drift, t_drift = _rotation(32.0), t + 0.01  # within tau = 0.06 of the true pose
+    src = torch.rand(40, 3, generator=g, dtype=torch.float64)
+    tgt = torch.cat([src[:8] @ R.T + t, src[8:24] @ R_drift.T + t_drift,
+                     torch.rand(16, 3, generator=g, dtype=torch.float64)])  # fmt: skip
+    clouds = (cloud, cloud @ R.T + t)
+    kw = dict(iterations=1000, tau=0.06, clouds=clouds, fitness_radius=0.005)
+    raw = geometry.ransac_procrustes(src, tgt, generator=torch.Generator().manual_seed(3), **kw)
+    torch.testing.assert_close(raw[0], R, atol=1e-6, rtol=0)
+    torch.testing.assert_close(raw[1], t, atol=1e-6, rtol=0)
+    refit = geometry.ransac_procrustes(
+        src, tgt, generator=torch.Generator().manual_seed(3), refit=True, **kw
+    )
+    assert (refit[0] - R).abs().max() > 0.01
+    full = geometry.ransac_procrustes(
+        src, tgt, generator=torch.Generator().manual_seed(3), coarse_points=0, **kw
+    )
+    assert torch.equal(full[0], raw[0])  # the first pass keeps the winner of the full check
+    for name, bad in (("coarse_points", -1), ("finalists", 0), ("refit", 1)):
+        with pytest.raises(ValueError, match=name):
+            geometry.ransac_procrustes(src, tgt, **{**kw, name: bad})
 
 
 def test_pose_fitness():

@@ -36,8 +36,8 @@ start from the same host weights and see the same batches).
 Read-out (the same for every learned row): matches are the mutual maxima of the matrix above
 ``threshold`` (:func:`~diffreg_plugin.geometry.extract_matches`), between the coarse
 superpoints. Rigid pose: :func:`ransac_procrustes` over those matches (3-point hypotheses;
-the ``fitness_candidates`` with the most inliers are refitted on their inliers, and the one
-that lays the most source points within ``fitness_radius`` of the target view wins).
+of the ``fitness_candidates`` with the most inliers, the one that lays the most source points
+within ``fitness_radius`` of the target view wins, as drawn).
 Non-rigid flow: each point's flow blended from its 3 nearest matched source superpoints
 (inverse distance, :func:`interpolate_flow`).
 
@@ -197,8 +197,10 @@ class Registration3DConfig(Config):
     threshold: read-out threshold of every learned row (mutual maxima strictly above it).
     ransac_iterations, ransac_tau: the rigid pose solver (3-point hypotheses, inlier distance).
     fitness_candidates, fitness_radius: the hypotheses with the most inliers that the solver
-    shortlists and refits, and the distance at which it then scores each on the full views
+    shortlists, and the distance at which it then scores each on the full views
     (:func:`~diffreg_plugin.geometry.pose_fitness`); 1 = the inlier count alone decides.
+    fitness_refit: refit the shortlisted hypotheses on their inliers before the check (the
+    solver of session 9, with 200 candidates; measured worse).
     flow_fitness_radius: non-rigid best of K: the truncation distance of
     :func:`~diffreg_plugin.hypotheses.flow_fitness_score`, the rows' scorer; 0 = the head's
     own scorer (``isometry``, one chain per pair).
@@ -241,8 +243,9 @@ class Registration3DConfig(Config):
     threshold: float = 0.1
     ransac_iterations: int = 1000
     ransac_tau: float = 0.08
-    fitness_candidates: int = 200
+    fitness_candidates: int = 1000
     fitness_radius: float = 0.02
+    fitness_refit: bool = False
     flow_fitness_radius: float = 0.05
     nonrigid_combine: str = "rows"
     icp: bool = False
@@ -600,6 +603,7 @@ def pose_check(cfg: Registration3DConfig, src: np.ndarray, tgt: np.ndarray) -> D
         "clouds": (torch.from_numpy(np.asarray(src)), torch.from_numpy(np.asarray(tgt))),
         "candidates": cfg.fitness_candidates,
         "fitness_radius": cfg.fitness_radius,
+        "refit": cfg.fitness_refit,
     }
 
 
@@ -849,6 +853,7 @@ def chain_scorer(task: str, cfg: Registration3DConfig) -> Dict[str, Any]:
     scorer = functools.partial(
         rigid_fitness_score, radius=cfg.ransac_tau, fitness_radius=cfg.fitness_radius,
         hypotheses=cfg.ransac_iterations, candidates=cfg.fitness_candidates,
+        refit=cfg.fitness_refit,
     )  # fmt: skip
     return {"scorer": scorer}
 
@@ -1239,7 +1244,7 @@ def main(args: Any) -> int:
         field: value for key, field in options.items()
         if (value := getattr(args, key, None)) is not None
     }  # fmt: skip
-    for flag in ("hold_out_scans", "icp"):
+    for flag in ("hold_out_scans", "icp", "fitness_refit"):
         if getattr(args, flag, False):
             overrides[flag] = True
     run(args.task, quick=args.quick, seeds=args.seeds, out=args.out,
