@@ -269,15 +269,12 @@ def flow_fitness_score(
         keep = matched[b].cpu()
         if not bool(keep.any()) or len(src) == 0 or len(tgt) == 0:
             continue
-        query = src[:: -(-len(src) // points)].double()
+        query, tgt = src[:: -(-len(src) // points)].double(), tgt.double()
         xb, yb = x[b].detach().cpu().double(), y[b].detach().cpu().double()
         moved = query + interpolate_flow(xb[keep], yb[keep], query, k=k)
         chunk = max(1, 4_000_000 // len(tgt))
         nearest = torch.cat(
-            [
-                torch.cdist(moved[i : i + chunk], tgt.double()).amin(-1)
-                for i in range(0, len(moved), chunk)
-            ]
+            [torch.cdist(moved[i : i + chunk], tgt).amin(-1) for i in range(0, len(moved), chunk)]
         )
         fit = (1.0 - nearest / radius).clamp_min(0.0)
         scores[b] = (
