@@ -36,6 +36,7 @@ from torch import Tensor
 from diffreg_plugin._checks import check_int, check_positive, check_tensor
 from diffreg_plugin.api import MatchingCondition
 from diffreg_plugin.geometry import (
+    _even_subset,
     interpolate_flow,
     mutual_max_mask,
     pose_fitness,
@@ -243,7 +244,7 @@ def flow_fitness_score(
     """How closely each item's flow lays the source view onto the target view, in [0, 1].
 
     The item's hard matches are the anchors of its flow. Up to ``points`` source-view points
-    (an even stride over the cloud) move by the flow blended from their ``k`` nearest anchors
+    (evenly spaced in index) move by the flow blended from their ``k`` nearest anchors
     (:func:`~diffreg_plugin.geometry.interpolate_flow`, the non-rigid read-out), and each
     scores ``max(0, 1 - d / radius)`` with ``d`` its distance to the nearest target-view point
     (one minus a chamfer distance truncated at ``radius``, over ``radius``). A wrong anchor
@@ -269,7 +270,7 @@ def flow_fitness_score(
         keep = matched[b].cpu()
         if not bool(keep.any()) or len(src) == 0 or len(tgt) == 0:
             continue
-        query, tgt = src[:: -(-len(src) // points)].double(), tgt.double()
+        query, tgt = _even_subset(src, points).double(), tgt.double()
         xb, yb = x[b].detach().cpu().double(), y[b].detach().cpu().double()
         moved = query + interpolate_flow(xb[keep], yb[keep], query, k=k)
         chunk = max(1, 4_000_000 // len(tgt))
