@@ -279,6 +279,12 @@ def build_parser() -> argparse.ArgumentParser:
         "views, the best kept (default 1000; 1 = the inlier count alone decides)",
     )
     task.add_argument(
+        "--fitness-unweighted",
+        action="store_true",
+        help="rigid3d: score the hypotheses by the plain share of source points on the target "
+        "(default: weighted by the matchability the head predicts for each region)",
+    )
+    task.add_argument(
         "--fitness-refit",
         action="store_true",
         help="rigid3d: refit those hypotheses on their inliers before the check (the earlier "

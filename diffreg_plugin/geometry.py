@@ -8,7 +8,7 @@ Rigid transforms map side 0 onto side 1: ``tgt ~= src @ R.T + t`` with ``R (B, D
 from __future__ import annotations
 
 import numbers
-from typing import NamedTuple, Optional
+from typing import Any, NamedTuple, Optional
 
 import torch
 from torch import Tensor
@@ -31,6 +31,7 @@ __all__ = [
     "weighted_procrustes",
     "apply_transform",
     "pose_fitness",
+    "view_matchability",
     "ransac_procrustes",
     "icp_refine",
     "interpolate_flow",
@@ -294,20 +295,35 @@ def apply_transform(points: Tensor, R: Tensor, t: Tensor) -> Tensor:
 
 
 # ----- robust estimators on correspondences ------------------------------------------------
-def pose_fitness(src: Tensor, tgt: Tensor, R: Tensor, t: Tensor, radius: float) -> Tensor:
+def pose_fitness(
+    src: Tensor,
+    tgt: Tensor,
+    R: Tensor,
+    t: Tensor,
+    radius: float,
+    weights: Optional[tuple[Tensor, Tensor]] = None,
+) -> Tensor:
     """Share of ``src`` points that land within ``radius`` of a ``tgt`` point, per pose.
 
     A check of a pose that needs no correspondences: it scores any pose on the clouds
     themselves (the fitness of ICP and of Open3D's RANSAC). Computed in chunks of poses, so
     memory stays near 4 M distances whatever the number of poses.
 
+    With ``weights`` (each point's predicted matchability in [0, 1], e.g. from
+    :func:`view_matchability`), a source point that lands within ``radius`` scores its own
+    weight plus that of the nearest target point, minus 1: contact between two regions both
+    predicted to overlap counts +1, between two predicted not to, -1. At low overlap a wrong
+    pose often lays more surface on surface than the true one, but in the wrong regions.
+
     Args:
         src: (P, 3) source cloud. tgt: (Q, 3) target cloud.
         R: (H, 3, 3) rotations, t: (H, 3) translations, ``tgt ~= src @ R.T + t``.
         radius: distance in the unit of the clouds (> 0).
+        weights: optional (source weights (P,), target weights (Q,)), finite.
 
     Returns:
-        (H,) float64 shares in [0, 1]; zeros when either cloud is empty.
+        (H,) float64 scores: shares in [0, 1], or in [-1, 1] with ``weights``; zeros when
+        either cloud is empty.
     """
     check_tensor("src", src, (None, 3), floating=True)
     check_tensor("tgt", tgt, (None, 3), floating=True)
@@ -315,6 +331,7 @@ def pose_fitness(src: Tensor, tgt: Tensor, R: Tensor, t: Tensor, radius: float) 
     check_tensor("R", R, ("H", 3, 3), sizes=sizes, floating=True)
     check_tensor("t", t, ("H", 3), sizes=sizes, floating=True)
     radius = check_positive("radius", radius)
+    w_src, w_tgt = _check_weights(weights, len(src), len(tgt))
     src, tgt = src.detach().double(), tgt.detach().double()
     R, t = R.detach().double(), t.detach().double()
     H = R.shape[0]
@@ -324,9 +341,66 @@ def pose_fitness(src: Tensor, tgt: Tensor, R: Tensor, t: Tensor, radius: float) 
     shares = []
     for k in range(0, H, chunk):
         moved = src[None] @ R[k : k + chunk].transpose(1, 2) + t[k : k + chunk, None, :]
-        nearest = torch.cdist(moved, tgt[None].expand(len(moved), -1, -1)).amin(-1)
-        shares.append((nearest <= radius).double().mean(-1))
+        nearest, index = torch.cdist(moved, tgt[None].expand(len(moved), -1, -1)).min(-1)
+        close = (nearest <= radius).double()
+        if w_src is not None:
+            close = close * (w_src + w_tgt[index] - 1)
+        shares.append(close.mean(-1))
     return torch.cat(shares) if shares else torch.zeros(0, dtype=torch.float64, device=src.device)
+
+
+def _check_weights(weights: Any, P: int, Q: int) -> tuple[Optional[Tensor], Optional[Tensor]]:
+    """(source (P,), target (Q,)) float64 weights of :func:`pose_fitness`, or (None, None)."""
+    if weights is None:
+        return None, None
+    if not isinstance(weights, (tuple, list)) or len(weights) != 2:
+        raise ValueError("weights: expected a (source weights (P,), target weights (Q,)) pair")
+    check_tensor("weights[0]", weights[0], (P,), floating=True, finite=True)
+    check_tensor("weights[1]", weights[1], (Q,), floating=True, finite=True)
+    return weights[0].detach().double(), weights[1].detach().double()
+
+
+def view_matchability(
+    matrix: Tensor,
+    pos0: Tensor,
+    pos1: Tensor,
+    clouds: tuple[Tensor, Tensor],
+    mask0: Optional[Tensor] = None,
+    mask1: Optional[Tensor] = None,
+) -> tuple[Tensor, Tensor]:
+    """Each view point's predicted matchability: the mass of its nearest superpoint's row
+    (source) or column (target) of a matching matrix, over the largest such mass.
+
+    Args:
+        matrix: (M, N) matching matrix of one item (e.g. a Sinkhorn estimate without its
+            dustbin; rows and columns of matched superpoints carry the mass).
+        pos0: (M, 3), pos1: (N, 3) superpoint positions, in the frame of ``clouds``.
+        clouds: (source cloud (P, 3), target cloud (Q, 3)).
+        mask0: optional (M,) bool valid superpoints; mask1 likewise (N,).
+
+    Returns:
+        (source weights (P,), target weights (Q,)) float64 in [0, 1] for :func:`pose_fitness`;
+        all zeros without a valid superpoint or without mass.
+    """
+    sizes: dict = {}
+    check_tensor("matrix", matrix, ("M", "N"), sizes=sizes, floating=True)
+    check_tensor("pos0", pos0, ("M", 3), sizes=sizes, floating=True)
+    check_tensor("pos1", pos1, ("N", 3), sizes=sizes, floating=True)
+    out = []
+    for mass, pos, cloud, mask, name in (
+        (matrix.sum(1), pos0, clouds[0], mask0, "mask0"),
+        (matrix.sum(0), pos1, clouds[1], mask1, "mask1"),
+    ):
+        mass, pos, cloud = mass.detach().double(), pos.detach().double(), cloud.detach().double()
+        if mask is not None:
+            check_tensor(name, mask, (len(pos),), dtype=torch.bool)
+            mass, pos = mass[mask], pos[mask]
+        if len(pos) == 0 or len(cloud) == 0 or not bool((mass > 0).any()):
+            out.append(torch.zeros(len(cloud), dtype=torch.float64, device=cloud.device))
+            continue
+        nearest = torch.cdist(cloud, pos).argmin(-1)
+        out.append((mass / mass.max()).clamp(0, 1)[nearest])
+    return out[0], out[1]
 
 
 def _refit_on_inliers(
@@ -369,6 +443,7 @@ def ransac_procrustes(
     coarse_points: int = 64,
     finalists: int = 50,
     refit: bool = False,
+    weights: Optional[tuple[Tensor, Tensor]] = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """A rigid pose from putative correspondences: RANSAC over 3-point Procrustes hypotheses.
 
@@ -385,7 +460,9 @@ def ransac_procrustes(
     Refitting the candidates on their inliers first (``refit``) pulls a right hypothesis
     towards that wrong consensus: measured on the rigid benchmark it loses 0.13 RR on
     3DMatch-like pairs. To stay cheap the check runs twice: every candidate on
-    ``coarse_points`` source points, then the ``finalists`` best on ``fitness_points``.
+    ``coarse_points`` source points, then the ``finalists`` best on ``fitness_points``. With
+    ``weights`` (the views' predicted matchability) the check is :func:`pose_fitness`'s
+    weighted score: contact in regions predicted not to overlap counts against a pose.
 
     Args:
         src: (K, 3) source points of the correspondences.
@@ -405,6 +482,8 @@ def ransac_procrustes(
         finalists: candidates that the first pass sends to the final check (>= 1).
         refit: refit each candidate on its inliers (``refine`` rounds) before the check, and
             return the refitted pose.
+        weights: optional (source weights (P,), target weights (Q,)) of ``clouds`` for the
+            check (:func:`view_matchability`); needs ``clouds``.
 
     Returns:
         (R (3, 3), t (3,), inliers (K,) bool) with ``tgt ~= src @ R.T + t``. With fewer than 3
@@ -428,6 +507,9 @@ def ransac_procrustes(
             raise ValueError("clouds: expected a (source cloud (P, 3), target cloud (Q, 3)) pair")
         check_tensor("clouds[0]", clouds[0], (None, 3), floating=True, finite=True)
         check_tensor("clouds[1]", clouds[1], (None, 3), floating=True, finite=True)
+        _check_weights(weights, len(clouds[0]), len(clouds[1]))
+    elif weights is not None:
+        raise ValueError("weights: the views' weights need clouds")
     src, tgt = src.detach().double(), tgt.detach().double()
     K = src.shape[0]
     eye = torch.eye(3, dtype=torch.float64)
@@ -452,22 +534,31 @@ def ransac_procrustes(
         R, t, inliers = _refit_on_inliers(src, tgt, R, t, inliers, tau, refine)
     best = 0
     if checked and len(shortlist) > 1:
-        cloud = _even_subset(clouds[0].detach(), fitness_points)
+
+        def fitness(index: Tensor, R: Tensor, t: Tensor) -> Tensor:  # on source points index
+            index = index.to(clouds[0].device)
+            w = None if weights is None else (weights[0][index], weights[1])
+            return pose_fitness(clouds[0][index], clouds[1], R, t, fitness_radius, w)
+
+        fine = _even_index(len(clouds[0]), fitness_points)
         keep = torch.arange(len(shortlist))
-        if 0 < coarse_points < len(cloud) and finalists < len(keep):
-            rough = pose_fitness(
-                _even_subset(cloud, coarse_points), clouds[1], R, t, fitness_radius
-            )
-            keep = rough.argsort(descending=True, stable=True)[:finalists]
-        best = int(keep[pose_fitness(cloud, clouds[1], R[keep], t[keep], fitness_radius).argmax()])
+        if 0 < coarse_points < len(fine) and finalists < len(keep):
+            coarse = fine[_even_index(len(fine), coarse_points)]
+            keep = fitness(coarse, R, t).argsort(descending=True, stable=True)[:finalists]
+        best = int(keep[fitness(fine, R[keep], t[keep]).argmax()])
     return R[best], t[best], inliers[best]
+
+
+def _even_index(size: int, count: int) -> Tensor:
+    """At most ``count`` of ``range(size)``, evenly spaced."""
+    if size <= count:
+        return torch.arange(size)
+    return torch.linspace(0, size - 1, count).round().long()
 
 
 def _even_subset(points: Tensor, count: int) -> Tensor:
     """At most ``count`` of ``points`` (P, D), evenly spaced in index."""
-    if len(points) <= count:
-        return points
-    return points[torch.linspace(0, len(points) - 1, count).round().long()]
+    return points[_even_index(len(points), count).to(points.device)]
 
 
 def icp_refine(

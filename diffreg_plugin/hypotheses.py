@@ -37,10 +37,12 @@ from diffreg_plugin._checks import check_int, check_positive, check_tensor
 from diffreg_plugin.api import MatchingCondition
 from diffreg_plugin.geometry import (
     _even_subset,
+    extract_matches,
     interpolate_flow,
     mutual_max_mask,
     pose_fitness,
     ransac_procrustes,
+    view_matchability,
     weighted_procrustes,
 )
 from diffreg_plugin.registry import SCORERS
@@ -161,17 +163,24 @@ def rigid_fitness_score(
     hypotheses: int = 1000,
     candidates: int = 1000,
     refit: bool = False,
+    matchability: bool = True,
     seed: int = 0,
 ) -> Tensor:
-    """The fitness on the full views of each item's rigid pose, (B,) float64 in [0, 1].
+    """The fitness on the full views of each item's rigid pose, (B,) float64 in [-1, 1].
 
-    Each item's hard matches go through :func:`~diffreg_plugin.geometry.ransac_procrustes`
+    Each item's matches (:func:`~diffreg_plugin.geometry.extract_matches`, mutual maxima above
+    ``threshold``, in its order) go through :func:`~diffreg_plugin.geometry.ransac_procrustes`
     with the views (``hypotheses`` triplets, inlier distance ``radius``, ``candidates``
     re-scored at ``fitness_radius``, refitted first with ``refit``; the triplets from a
-    private generator seeded with
-    ``seed``); the item scores the :func:`~diffreg_plugin.geometry.pose_fitness` of the pose
-    it returns, 0 when no pose is found. So a chain is judged by the pose its read-out gives:
-    inlier counts favour chains whose near-miss matches agree on a slightly wrong pose.
+    private generator seeded with ``seed``); the item scores the
+    :func:`~diffreg_plugin.geometry.pose_fitness` of the pose it returns, 0 when no pose is
+    found. So a chain is judged by the pose its read-out gives: inlier counts favour chains
+    whose near-miss matches agree on a slightly wrong pose. With ``matchability`` the check is
+    weighted by each view point's predicted matchability, read off the item's own matrix
+    (:func:`~diffreg_plugin.geometry.view_matchability`): contact between regions the matrix
+    leaves unmatched counts against a pose (scores in [-1, 1]; without it shares in [0, 1]).
+    Solving the same read-out with the same arguments and a generator seeded with ``seed``
+    returns the pose that was scored.
 
     ``cond.extras["clouds"]`` holds one (source cloud (P, 3), target cloud (Q, 3)) pair per
     item of the condition before it was repeated for the chains: with B items and C clouds,
@@ -180,19 +189,28 @@ def rigid_fitness_score(
     ``rigid_inliers``.
     """
     radius = check_positive("radius", radius)
+    if not isinstance(matchability, bool):
+        raise ValueError(f"matchability: expected a bool, got {matchability!r}")
     item_views = _item_views(cond, matrix.shape[0], "rigid_fitness")
-    matched, x, y = _hard_partners(matrix, cond, threshold, "rigid_fitness")
-    B = x.shape[0]
-    scores = torch.zeros(B, dtype=torch.float64)
+    if cond.pos0 is None or cond.pos1 is None:
+        raise ValueError("scorer 'rigid_fitness' needs cond.pos0 and cond.pos1 (B, L, 3)")
+    found = extract_matches(matrix.detach(), cond.mask0, cond.mask1, threshold=threshold)
+    scores = torch.zeros(matrix.shape[0], dtype=torch.float64)
     for b, views in enumerate(item_views):
-        keep = matched[b]
+        i, j = found.i[found.b == b], found.j[found.b == b]
+        x, y = (p.detach().cpu().float() for p in (cond.pos0[b, i], cond.pos1[b, j]))
+        weights = None
+        if matchability:
+            weights = view_matchability(
+                matrix[b], cond.pos0[b], cond.pos1[b], views, cond.mask0[b], cond.mask1[b]
+            )
         R, t, inliers = ransac_procrustes(
-            x[b, keep].detach().cpu(), y[b, keep].detach().cpu(), iterations=hypotheses,
-            tau=radius, generator=torch.Generator().manual_seed(int(seed)), clouds=views,
-            candidates=candidates, fitness_radius=fitness_radius, refit=refit,
+            x, y, iterations=hypotheses, tau=radius, clouds=views, candidates=candidates,
+            generator=torch.Generator().manual_seed(int(seed)), fitness_radius=fitness_radius,
+            refit=refit, weights=weights,
         )  # fmt: skip
         if bool(inliers.any()):
-            scores[b] = pose_fitness(*views, R[None], t[None], fitness_radius)[0]
+            scores[b] = pose_fitness(*views, R[None], t[None], fitness_radius, weights)[0]
     return scores.to(matrix.device)
 
 

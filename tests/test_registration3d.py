@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from diffreg_plugin import cli, geometry
+from diffreg_plugin.api import MatchingCondition
 from diffreg_plugin.apps import register as register_app
 from diffreg_plugin.bench.data import pairs3d as data3d
 from diffreg_plugin.bench.hosts.lepard import make_lepard_batch
@@ -128,6 +129,9 @@ def test_cli_passes_budget_options(monkeypatch):
     assert "fitness_refit" not in seen
     args = cli.build_parser().parse_args(["bench", "rigid3d", "--fitness-refit"])
     assert r3d.main(args) == 0 and seen["fitness_refit"] is True
+    assert "fitness_matchability" not in seen
+    args = cli.build_parser().parse_args(["bench", "rigid3d", "--fitness-unweighted"])
+    assert r3d.main(args) == 0 and seen["fitness_matchability"] is False
     with pytest.raises(SystemExit):
         cli.build_parser().parse_args(["bench", "rigid3d", "--fitness-candidates", "0"])
     with pytest.raises(ValueError, match="fitness_radius"):
@@ -146,6 +150,11 @@ def test_chain_scorer_reads_the_views():
     cfg = r3d.make_config()
     rigid, nonrigid = r3d.chain_scorer("rigid3d", cfg), r3d.chain_scorer("nonrigid3d", cfg)
     assert rigid["scorer"].func is rigid_fitness_score
+    assert rigid["scorer"].keywords["matchability"] is True
+    assert rigid["scorer"].keywords["seed"] == 0
+    assert r3d.chain_scorer("rigid3d", cfg, 7)["scorer"].keywords["seed"] == 7
+    plain = r3d.chain_scorer("rigid3d", cfg.replace(fitness_matchability=False))
+    assert plain["scorer"].keywords["matchability"] is False
     assert nonrigid["scorer"].func is flow_fitness_score
     assert nonrigid["scorer"].keywords == {"radius": cfg.flow_fitness_radius}
     assert nonrigid["combine"] == "rows" and "combine" not in rigid
@@ -155,6 +164,48 @@ def test_chain_scorer_reads_the_views():
     assert r3d.row_labels("rigid3d", cfg)["best4"] == "Diff-Reg(best of 4, 4 steps)"
     assert r3d.chain_scorer("nonrigid3d", cfg.replace(flow_fitness_radius=0.0)) == {}
     assert r3d.chain_scorer("rigid3d", cfg.replace(fitness_candidates=1)) == {}
+
+
+@pytest.mark.parametrize("matchability", [True, False])
+def test_best_of_k_solves_the_picked_chain_into_the_pose_its_scorer_judged(matchability):
+    """The bench and ``register`` solve the picked chain with the scorer's generator, match
+    order, views and weights: the pose that comes back has exactly the fitness the scorer
+    gave the chain. A fresh draw judges other triplets of the same noisy matches."""
+    g = torch.Generator().manual_seed(2)
+    cloud = torch.rand(300, 3, generator=g)
+    R, t = _rotation(25.0).float(), torch.tensor([0.2, -0.1, 0.1])
+    views = (cloud, cloud @ R.T + t)
+    pos0 = cloud[::10]
+    pos1 = pos0 @ R.T + t + 0.03 * torch.randn(30, 3, generator=g)  # noisy true partners
+    partner = torch.cat([torch.arange(8), 8 + torch.randperm(22, generator=g)])
+    matrix = torch.zeros(1, 30, 30)
+    # distinct values: the read-out orders its matches by value, not by row
+    matrix[0, torch.arange(30), partner] = 0.2 + 0.8 * torch.rand(30, generator=g)
+    ok = torch.ones(1, 30, dtype=torch.bool)
+    data = {"src_mask": ok, "tgt_mask": ok, "s_pcd": pos0[None], "t_pcd": pos1[None],
+            "src_pcd_list": [views[0]], "tgt_pcd_list": [views[1]],
+            "conf_matrix_pred": matrix}  # fmt: skip
+    cond = MatchingCondition(torch.zeros(1, 30, 4), torch.zeros(1, 30, 4), pos0=pos0[None],
+                             pos1=pos1[None], extras={"clouds": (views,)})  # fmt: skip
+    cfg = r3d.make_config(fitness_matchability=matchability)
+    src_c, tgt_c, _ = r3d.read_matches(matrix, data, cfg.threshold)
+    check = r3d.pose_check(cfg, data)
+    assert (check["weights"] is not None) == matchability
+    assert r3d.pose_check(cfg, data, head=False)["weights"] is None  # a host's confidences
+
+    def solved_fitness(seed):
+        R_s, t_s, _ = geometry.ransac_procrustes(
+            src_c, tgt_c, iterations=cfg.ransac_iterations, tau=cfg.ransac_tau,
+            generator=r3d.solver_generator(seed), **check,
+        )  # fmt: skip
+        return geometry.pose_fitness(
+            *views, R_s[None], t_s[None], cfg.fitness_radius, check["weights"]
+        )[0]
+
+    for seed in (0, 5):
+        score = r3d.chain_scorer("rigid3d", cfg, seed)["scorer"](matrix, cond)
+        assert score[0] == solved_fitness(seed)
+    assert 0.1 < solved_fitness(0) < 1 and solved_fitness(0) != solved_fitness(5)  # draws differ
 
 
 def test_config_and_task_errors():
@@ -269,6 +320,65 @@ def test_ransac_procrustes_returns_the_checked_hypothesis_as_drawn():
     for name, bad in (("coarse_points", -1), ("finalists", 0), ("refit", 1)):
         with pytest.raises(ValueError, match=name):
             geometry.ransac_procrustes(src, tgt, **{**kw, name: bad})
+
+
+def _strip(x0: float, x1: float, step: float = 0.05) -> torch.Tensor:
+    """A flat grid of points, x in [x0, x1), y in [0, 1), z = 0."""
+    xs, ys = torch.arange(x0, x1 - 1e-9, step), torch.arange(0.0, 1.0 - 1e-9, step)
+    grid = torch.stack(torch.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+    return torch.cat([grid, torch.zeros(len(grid), 1)], 1).double()
+
+
+def test_weighted_check_rejects_a_pose_that_joins_regions_predicted_not_to_overlap():
+    """Two crops of one plane overlap by 20 % (x in [1.6, 2)); a consensus of wrong matches
+    shifts the source by 1, which lays 70 % of it on the target, in the wrong regions. The plain
+    check takes the shift; weighted by where the matches say the views overlap, the true pose
+    (the identity) wins."""
+    src, tgt = _strip(0.0, 2.0), _strip(1.6, 3.6)
+    g = torch.Generator().manual_seed(0)
+    flat = torch.tensor([1.0, 1, 0], dtype=torch.float64)
+    true = torch.rand(6, 3, generator=g, dtype=torch.float64) * flat * 0.4 + torch.tensor(
+        [1.6, 0, 0], dtype=torch.float64
+    )  # 6 exact matches in the overlap
+    shifted = torch.rand(20, 3, generator=g, dtype=torch.float64) * flat
+    x = torch.cat([true, shifted])
+    y = torch.cat([true, shifted + torch.tensor([1.0, 0, 0], dtype=torch.float64)])
+    weights = ((src[:, 0] >= 1.6).double(), (tgt[:, 0] < 2.0).double())
+    kw = dict(iterations=500, tau=0.05, clouds=(src, tgt), fitness_radius=0.01)
+    plain = geometry.ransac_procrustes(x, y, generator=torch.Generator().manual_seed(1), **kw)
+    torch.testing.assert_close(plain[1], torch.tensor([1.0, 0, 0], dtype=torch.float64))
+    weighted = geometry.ransac_procrustes(
+        x, y, generator=torch.Generator().manual_seed(1), weights=weights, **kw
+    )
+    torch.testing.assert_close(weighted[0], torch.eye(3, dtype=torch.float64))
+    torch.testing.assert_close(weighted[1], torch.zeros(3, dtype=torch.float64))
+    poses = torch.stack([weighted[0], plain[0]]), torch.stack([weighted[1], plain[1]])
+    share = geometry.pose_fitness(src, tgt, *poses, 0.01)
+    torch.testing.assert_close(share, torch.tensor([0.2, 0.7], dtype=torch.float64))
+    scored = geometry.pose_fitness(src, tgt, *poses, 0.01, weights)
+    torch.testing.assert_close(scored, torch.tensor([0.2, -0.3], dtype=torch.float64))
+    with pytest.raises(ValueError, match="weights"):
+        geometry.ransac_procrustes(x, y, weights=weights)  # no clouds
+    with pytest.raises(ValueError, match=r"weights\[1\]"):
+        geometry.pose_fitness(src, tgt, *poses, 0.01, (weights[0], weights[1][:5]))
+
+
+def test_view_matchability_reads_row_and_column_mass_onto_the_nearest_view_points():
+    matrix = torch.tensor([[0.8, 0.0], [0.0, 0.4], [0.0, 0.0]])
+    pos0 = torch.tensor([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0]])
+    pos1 = torch.tensor([[0.0, 0, 0], [5.0, 0, 0]])
+    view0 = torch.tensor([[0.1, 0, 0], [0.9, 0, 0], [2.2, 0, 0], [1.2, 0, 0]])
+    view1 = torch.tensor([[4.0, 0, 0], [0.3, 0, 0]])
+    w0, w1 = geometry.view_matchability(matrix, pos0, pos1, (view0, view1))
+    torch.testing.assert_close(w0, torch.tensor([1.0, 0.5, 0.0, 0.5], dtype=torch.float64))
+    torch.testing.assert_close(w1, torch.tensor([0.5, 1.0], dtype=torch.float64))
+    mask0 = torch.tensor([True, False, True])  # row 1 invalid: its view points go to rows 0, 2
+    w0, _ = geometry.view_matchability(matrix, pos0, pos1, (view0, view1), mask0=mask0)
+    torch.testing.assert_close(w0, torch.tensor([1.0, 1.0, 0.0, 0.0], dtype=torch.float64))
+    empty, _ = geometry.view_matchability(matrix * 0, pos0, pos1, (view0, view1))
+    assert torch.equal(empty, torch.zeros(4, dtype=torch.float64))
+    with pytest.raises(ValueError, match="pos1"):
+        geometry.view_matchability(matrix, pos0, pos1[:1], (view0, view1))
 
 
 def test_pose_fitness():

@@ -396,9 +396,15 @@ def test_rigid_fitness_prefers_the_chain_whose_pose_fits_the_views():
     pair = cond.repeat_items(3)
     options = dict(threshold=0.5, radius=0.02, hypotheses=200)
     inliers = rigid_inlier_score(chains, pair, threshold=0.5, radius=0.02)
-    fitness = rigid_fitness_score(chains, pair, fitness_radius=0.01, **options)
+    fitness = rigid_fitness_score(chains, pair, fitness_radius=0.01, matchability=False, **options)
     assert inliers[1] > inliers[0] and fitness[0] > 0.99 > 0.5 > fitness[1]
     assert fitness[2] == 0 and fitness.dtype == torch.float64  # no match, no pose
+    # weighted, the true chain's 10 matched rows leave most of the fully overlapping views
+    # predicted unmatched: contact there counts against it, and it scores below 0
+    weighted = rigid_fitness_score(chains, pair, fitness_radius=0.01, **options)
+    assert weighted[0] < 0 < fitness[0] and weighted[2] == 0
+    with pytest.raises(ValueError, match="matchability"):
+        rigid_fitness_score(chains, pair, matchability=1, **options)
     with pytest.raises(ValueError, match="clouds"):
         rigid_fitness_score(chains, rigid_pair().repeat_items(3), **options)
     two = dataclasses.replace(pair, extras={"clouds": cond.extras["clouds"] * 2})

@@ -28,6 +28,7 @@ from diffreg_plugin.bench.runners.registration3d import (
     make_config,
     pose_check,
     read_matches,
+    solver_generator,
 )
 from diffreg_plugin.geometry import icp_refine, interpolate_flow, pose_fitness, ransac_procrustes
 from diffreg_plugin.wrap import unwrap, wrap
@@ -229,7 +230,7 @@ def register_clouds(
     kwargs: Dict[str, Any] = {"init": "prior", "start_t": cfg.warm_start_t} if warm else {}
     samples = DEFAULT_SAMPLES[task] if samples is None else check_int("samples", samples, 1)
     if samples > 1:
-        kwargs.update(num_samples=samples, **chain_scorer(task, cfg))
+        kwargs.update(num_samples=samples, **chain_scorer(task, cfg, seed))
     wrap(host, "lepard", head, eval_mode="replace", num_steps=int(k), sample_kwargs=kwargs,
          seed=seed, threshold=cfg.threshold)  # fmt: skip
     try:
@@ -244,9 +245,10 @@ def register_clouds(
     b = tgt_c.double().numpy() * scale + c_tgt
     result: Dict[str, Any] = {"src_corr": a, "tgt_corr": b, "score": score, "note": note}
     if not nonrigid:
+        # the best-of-K scorer's generator, views and weights: the pose it scored comes back
         R, t, inlier = ransac_procrustes(
             src_c, tgt_c, iterations=cfg.ransac_iterations, tau=cfg.ransac_tau,
-            generator=torch.Generator().manual_seed(seed), **pose_check(cfg, sub_s, sub_t),
+            generator=solver_generator(seed), **pose_check(cfg, out),
         )  # fmt: skip
         valid = int(inlier.sum()) >= 3
         if valid and refine:

@@ -110,7 +110,13 @@ from diffreg_plugin.bench.reporting import (
 )
 from diffreg_plugin.bench.training import warmup_cosine
 from diffreg_plugin.config import Config
-from diffreg_plugin.geometry import extract_matches, icp_refine, interpolate_flow, ransac_procrustes
+from diffreg_plugin.geometry import (
+    extract_matches,
+    icp_refine,
+    interpolate_flow,
+    ransac_procrustes,
+    view_matchability,
+)
 from diffreg_plugin.hypotheses import flow_fitness_score, rigid_fitness_score
 from diffreg_plugin.wrap import unwrap, wrap
 
@@ -132,6 +138,7 @@ __all__ = [
     "pose_check",
     "read_matches",
     "run",
+    "solver_generator",
     "set_specs",
     "thresholds",
     "train",
@@ -199,6 +206,11 @@ class Registration3DConfig(Config):
     fitness_candidates, fitness_radius: the hypotheses with the most inliers that the solver
     shortlists, and the distance at which it then scores each on the full views
     (:func:`~diffreg_plugin.geometry.pose_fitness`); 1 = the inlier count alone decides.
+    fitness_matchability: weight the head rows' check by each view point's predicted
+    matchability, read off the read-out's matrix
+    (:func:`~diffreg_plugin.geometry.view_matchability`): contact between regions the head
+    leaves unmatched counts against a pose. The host rows keep the plain check (its
+    dual-softmax confidences carry no matchability, :func:`pose_check`).
     fitness_refit: refit the shortlisted hypotheses on their inliers before the check (the
     solver of session 9, with 200 candidates; measured worse).
     flow_fitness_radius: non-rigid best of K: the truncation distance of
@@ -245,6 +257,7 @@ class Registration3DConfig(Config):
     ransac_tau: float = 0.08
     fitness_candidates: int = 1000
     fitness_radius: float = 0.02
+    fitness_matchability: bool = True
     fitness_refit: bool = False
     flow_fitness_radius: float = 0.05
     nonrigid_combine: str = "rows"
@@ -597,13 +610,31 @@ def read_matches(conf: Tensor, data: dict, threshold: float) -> Tuple[Tensor, Te
     return src, tgt, torch.stack([m.i, m.j], 1)
 
 
-def pose_check(cfg: Registration3DConfig, src: np.ndarray, tgt: np.ndarray) -> Dict[str, Any]:
-    """:func:`ransac_procrustes` keywords of the fitness check on the views (P, 3), (Q, 3)."""
+def pose_check(cfg: Registration3DConfig, data: dict, head: bool = True) -> Dict[str, Any]:
+    """:func:`ransac_procrustes` keywords of the fitness check of one pair's read-out.
+
+    ``data``: the host's output for one pair (its views ``src_pcd_list`` / ``tgt_pcd_list``,
+    superpoints, masks and ``conf_matrix_pred``). The views and matchability weights are those
+    the best-of-K scorer of :func:`chain_scorer` reads from the same matrix, so that with
+    :func:`solver_generator` the solve returns the pose it scored. ``head``: the matrix is a
+    head's estimate. The weights need a matrix whose row and column masses say which
+    superpoints match (the heads' Sinkhorn estimates); the host's dual-softmax confidences do
+    not (measured: host-alone RR 0.00 with the weights, 0.6 without), so host rows (``head``
+    False) get the plain check.
+    """
+    views = (data["src_pcd_list"][0], data["tgt_pcd_list"][0])
+    weights = None
+    if cfg.fitness_matchability and head:
+        weights = view_matchability(
+            data["conf_matrix_pred"][0].detach(), data["s_pcd"][0], data["t_pcd"][0], views,
+            data["src_mask"][0].bool(), data["tgt_mask"][0].bool(),
+        )  # fmt: skip
     return {
-        "clouds": (torch.from_numpy(np.asarray(src)), torch.from_numpy(np.asarray(tgt))),
+        "clouds": views,
         "candidates": cfg.fitness_candidates,
         "fitness_radius": cfg.fitness_radius,
         "refit": cfg.fitness_refit,
+        "weights": weights,
     }
 
 
@@ -674,12 +705,13 @@ def _evaluate_host(
     cfg: Registration3DConfig,
     seed: int,
     tick: Callable[[], None],
+    head: bool = False,
 ) -> List[Dict[str, Any]]:
-    """Per-pair metrics of one learned row: host forward (wrapped or not), read-out, solver."""
+    """Per-pair metrics of one learned row: host forward (wrapped or not), read-out, solver
+    (``head``: the read-out is the attached head's estimate, see :func:`pose_check`)."""
     rows = []
     host.eval()
-    for k, (pair, batch) in enumerate(zip(pairs, batches)):
-        generator = torch.Generator().manual_seed(seed * 100_003 + k)
+    for pair, batch in zip(pairs, batches):
         start = time.perf_counter()
         with torch.no_grad():
             data = host(dict(batch))
@@ -687,7 +719,7 @@ def _evaluate_host(
         if task == "rigid3d":
             R, t, inliers = ransac_procrustes(
                 src_c, tgt_c, iterations=cfg.ransac_iterations, tau=cfg.ransac_tau,
-                generator=generator, **pose_check(cfg, pair.src, pair.tgt),
+                generator=solver_generator(seed), **pose_check(cfg, data, head),
             )  # fmt: skip
             if cfg.icp and bool(inliers.any()):
                 R, t, _ = icp_refine(
@@ -836,14 +868,18 @@ def _step_costs(models: Dict[str, Tuple[torch.nn.Module, Any]], batch: dict, rou
     return out
 
 
-def chain_scorer(task: str, cfg: Registration3DConfig) -> Dict[str, Any]:
+def chain_scorer(task: str, cfg: Registration3DConfig, seed: int = 0) -> Dict[str, Any]:
     """The best-of-K rows' scorer keywords, the views read from ``cond.extras["clouds"]``.
 
     Rigid with the fitness check: the chain whose pose (the read-out's own solver) fits the
-    views best (:func:`rigid_fitness_score`). Non-rigid: by how closely the flow lays the
-    source view on the target view (:func:`flow_fitness_score`), each superpoint's row from
-    the chain that fits best around it (``nonrigid_combine="rows"``) or one chain per pair.
-    ``fitness_candidates`` 1 / ``flow_fitness_radius`` 0: the head's configured scorer.
+    views best (:func:`rigid_fitness_score`), its triplets drawn from a generator seeded with
+    ``seed``. Solve the picked chain's read-out with that same generator seed
+    (:func:`solver_generator`): a fresh draw would judge other triplets and lose the pose that
+    won (measured: best of 8 0.81 instead of 0.91 RR on 3DMatch-like pairs). Non-rigid: by how
+    closely the flow lays the source view on the target view (:func:`flow_fitness_score`),
+    each superpoint's row from the chain that fits best around it (``nonrigid_combine="rows"``)
+    or one chain per pair. ``fitness_candidates`` 1 / ``flow_fitness_radius`` 0: the head's
+    configured scorer.
     """
     if task == "nonrigid3d" and cfg.flow_fitness_radius > 0:
         scorer = functools.partial(flow_fitness_score, radius=cfg.flow_fitness_radius)
@@ -853,14 +889,23 @@ def chain_scorer(task: str, cfg: Registration3DConfig) -> Dict[str, Any]:
     scorer = functools.partial(
         rigid_fitness_score, radius=cfg.ransac_tau, fitness_radius=cfg.fitness_radius,
         hypotheses=cfg.ransac_iterations, candidates=cfg.fitness_candidates,
-        refit=cfg.fitness_refit,
+        refit=cfg.fitness_refit, matchability=cfg.fitness_matchability, seed=seed,
     )  # fmt: skip
     return {"scorer": scorer}
 
 
-def head_rows(task: str, cfg: Registration3DConfig) -> Dict[str, Tuple[int, Dict[str, Any]]]:
+def solver_generator(seed: int) -> torch.Generator:
+    """The generator of the rigid pose solver's triplets: the one the best-of-K scorer of
+    :func:`chain_scorer` draws from, so the pose solved from the picked chain is the pose the
+    scorer judged."""
+    return torch.Generator().manual_seed(int(seed))
+
+
+def head_rows(
+    task: str, cfg: Registration3DConfig, seed: int = 0
+) -> Dict[str, Tuple[int, Dict[str, Any]]]:
     """Row key -> (num_steps, sample_kwargs) of the rows that sample with the head."""
-    scorer = chain_scorer(task, cfg)
+    scorer = chain_scorer(task, cfg, seed)
     return {
         "steps1": (1, {}),
         "stepsk": (cfg.steps, {}),
@@ -891,13 +936,15 @@ def evaluate_rows(
         results["host"] = _evaluate_host(task, host_alone, pairs, batches, cfg, seed, tick)
     if "backbone" in rows:
         results["backbone"] = _evaluate_host(task, joint_host, pairs, batches, cfg, seed, tick)
-    for row, (steps, sample_kwargs) in head_rows(task, cfg).items():
+    for row, (steps, sample_kwargs) in head_rows(task, cfg, seed).items():
         if row not in rows:
             continue
         wrap(joint_host, "lepard", head, eval_mode="replace", num_steps=steps,
              sample_kwargs=sample_kwargs, seed=seed, threshold=cfg.threshold)  # fmt: skip
         try:
-            results[row] = _evaluate_host(task, joint_host, pairs, batches, cfg, seed, tick)
+            results[row] = _evaluate_host(
+                task, joint_host, pairs, batches, cfg, seed, tick, head=True
+            )
         finally:
             unwrap(joint_host)
     if "baseline" in rows:
@@ -1247,6 +1294,8 @@ def main(args: Any) -> int:
     for flag in ("hold_out_scans", "icp", "fitness_refit"):
         if getattr(args, flag, False):
             overrides[flag] = True
+    if getattr(args, "fitness_unweighted", False):
+        overrides["fitness_matchability"] = False
     run(args.task, quick=args.quick, seeds=args.seeds, out=args.out,
         progress=not getattr(args, "no_progress", False),
         save_models=getattr(args, "save_models", None), **overrides)  # fmt: skip
