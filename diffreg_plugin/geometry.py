@@ -386,6 +386,10 @@ def view_matchability(
     check_tensor("matrix", matrix, ("M", "N"), sizes=sizes, floating=True)
     check_tensor("pos0", pos0, ("M", 3), sizes=sizes, floating=True)
     check_tensor("pos1", pos1, ("N", 3), sizes=sizes, floating=True)
+    if not isinstance(clouds, (tuple, list)) or len(clouds) != 2:
+        raise ValueError("clouds: expected a (source cloud (P, 3), target cloud (Q, 3)) pair")
+    check_tensor("clouds[0]", clouds[0], (None, 3), floating=True)
+    check_tensor("clouds[1]", clouds[1], (None, 3), floating=True)
     out = []
     for mass, pos, cloud, mask, name in (
         (matrix.sum(1), pos0, clouds[0], mask0, "mask0"),

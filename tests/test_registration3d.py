@@ -379,6 +379,8 @@ def test_view_matchability_reads_row_and_column_mass_onto_the_nearest_view_point
     assert torch.equal(empty, torch.zeros(4, dtype=torch.float64))
     with pytest.raises(ValueError, match="pos1"):
         geometry.view_matchability(matrix, pos0, pos1[:1], (view0, view1))
+    with pytest.raises(ValueError, match=r"clouds\[1\]"):
+        geometry.view_matchability(matrix, pos0, pos1, (view0, view1[:, :2]))
 
 
 def test_pose_fitness():
