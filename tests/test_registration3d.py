@@ -191,7 +191,7 @@ def test_best_of_k_solves_the_picked_chain_into_the_pose_its_scorer_judged(match
     src_c, tgt_c, _ = r3d.read_matches(matrix, data, cfg.threshold)
     check = r3d.pose_check(cfg, data)
     assert (check["weights"] is not None) == matchability
-    assert r3d.pose_check(cfg, data, head=False)["weights"] is None  # a host's confidences
+    assert r3d.pose_check(cfg, data, head_estimate=False)["weights"] is None  # a host's confidences
 
     def solved_fitness(seed):
         R_s, t_s, _ = geometry.ransac_procrustes(

@@ -138,8 +138,8 @@ __all__ = [
     "pose_check",
     "read_matches",
     "run",
-    "solver_generator",
     "set_specs",
+    "solver_generator",
     "thresholds",
     "train",
     "versus_baseline",
@@ -610,21 +610,21 @@ def read_matches(conf: Tensor, data: dict, threshold: float) -> Tuple[Tensor, Te
     return src, tgt, torch.stack([m.i, m.j], 1)
 
 
-def pose_check(cfg: Registration3DConfig, data: dict, head: bool = True) -> Dict[str, Any]:
+def pose_check(cfg: Registration3DConfig, data: dict, head_estimate: bool = True) -> Dict[str, Any]:
     """:func:`ransac_procrustes` keywords of the fitness check of one pair's read-out.
 
     ``data``: the host's output for one pair (its views ``src_pcd_list`` / ``tgt_pcd_list``,
     superpoints, masks and ``conf_matrix_pred``). The views and matchability weights are those
     the best-of-K scorer of :func:`chain_scorer` reads from the same matrix, so that with
-    :func:`solver_generator` the solve returns the pose it scored. ``head``: the matrix is a
-    head's estimate. The weights need a matrix whose row and column masses say which
+    :func:`solver_generator` the solve returns the pose it scored. ``head_estimate``: the
+    matrix is a head's estimate. The weights need a matrix whose row and column masses say which
     superpoints match (the heads' Sinkhorn estimates); the host's dual-softmax confidences do
-    not (measured: host-alone RR 0.00 with the weights, 0.6 without), so host rows (``head``
-    False) get the plain check.
+    not (measured: host-alone RR 0.00 with the weights, 0.6 without), so host rows
+    (``head_estimate`` False) get the plain check.
     """
     views = (data["src_pcd_list"][0], data["tgt_pcd_list"][0])
     weights = None
-    if cfg.fitness_matchability and head:
+    if cfg.fitness_matchability and head_estimate:
         weights = view_matchability(
             data["conf_matrix_pred"][0].detach(), data["s_pcd"][0], data["t_pcd"][0], views,
             data["src_mask"][0].bool(), data["tgt_mask"][0].bool(),
@@ -705,10 +705,10 @@ def _evaluate_host(
     cfg: Registration3DConfig,
     seed: int,
     tick: Callable[[], None],
-    head: bool = False,
+    head_estimate: bool = False,
 ) -> List[Dict[str, Any]]:
     """Per-pair metrics of one learned row: host forward (wrapped or not), read-out, solver
-    (``head``: the read-out is the attached head's estimate, see :func:`pose_check`)."""
+    (``head_estimate``: the read-out is the attached head's, see :func:`pose_check`)."""
     rows = []
     host.eval()
     for pair, batch in zip(pairs, batches):
@@ -719,7 +719,7 @@ def _evaluate_host(
         if task == "rigid3d":
             R, t, inliers = ransac_procrustes(
                 src_c, tgt_c, iterations=cfg.ransac_iterations, tau=cfg.ransac_tau,
-                generator=solver_generator(seed), **pose_check(cfg, data, head),
+                generator=solver_generator(seed), **pose_check(cfg, data, head_estimate),
             )  # fmt: skip
             if cfg.icp and bool(inliers.any()):
                 R, t, _ = icp_refine(
@@ -943,7 +943,7 @@ def evaluate_rows(
              sample_kwargs=sample_kwargs, seed=seed, threshold=cfg.threshold)  # fmt: skip
         try:
             results[row] = _evaluate_host(
-                task, joint_host, pairs, batches, cfg, seed, tick, head=True
+                task, joint_host, pairs, batches, cfg, seed, tick, head_estimate=True
             )
         finally:
             unwrap(joint_host)
