@@ -54,8 +54,8 @@ VERSION = 1
 
 #: Host classes a checkpoint may rebuild: name -> (module, class, config class).
 HOSTS: Dict[str, Tuple[str, str, str]] = {
-    "lepard_host": ("diffreg_plugin.bench.hosts.lepard", "LepardHost", "LepardHostConfig"),
-    "eloftr_host": ("diffreg_plugin.bench.hosts.eloftr", "ELoFTRHost", "ELoFTRHostConfig"),
+    "lepard_host": ("diffreg_plugin.hosts.lepard", "LepardHost", "LepardHostConfig"),
+    "eloftr_host": ("diffreg_plugin.hosts.eloftr", "ELoFTRHost", "ELoFTRHostConfig"),
 }
 
 PathLike = Union[str, Path]

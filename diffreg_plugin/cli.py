@@ -3,9 +3,9 @@
 ``diffreg plugins`` lists every registry's names with the distribution providing each;
 ``diffreg bench-ops``, ``diffreg bench-scale`` and ``diffreg demo`` hand their parsed options to
 ``diffreg_plugin.bench.runners.ops.main``, ``diffreg_plugin.bench.runners.scale.main`` and
-``diffreg_plugin.apps.demo.main``; ``diffreg bench TASK``
+``diffreg_plugin.bench.demo.main``; ``diffreg bench TASK``
 runs ``rigid3d`` / ``nonrigid3d`` (``diffreg_plugin.bench.runners.registration3d.main``) or the
-synthetic ``permutation`` problem (``diffreg_plugin.apps.demo.main_permutation``);
+synthetic ``permutation`` problem (``diffreg_plugin.bench.demo.main_permutation``);
 ``diffreg register SRC TGT`` registers two point cloud files with the shipped weights
 (``diffreg_plugin.apps.register.main_register``); ``diffreg match IMG0 IMG1`` matches
 two image files with the shipped 2D weights and draws the matches
@@ -285,12 +285,6 @@ def build_parser() -> argparse.ArgumentParser:
         "(default: weighted by the matchability the head predicts for each region)",
     )
     task.add_argument(
-        "--fitness-refit",
-        action="store_true",
-        help="rigid3d: refit those hypotheses on their inliers before the check (the earlier "
-        "solver, with --fitness-candidates 200)",
-    )
-    task.add_argument(
         "--flow-fitness-radius",
         type=_share,
         default=None,
@@ -525,13 +519,13 @@ def _cmd_bench_scale(args: argparse.Namespace) -> Any:
 
 
 def _cmd_demo(args: argparse.Namespace) -> Any:
-    run = _lazy_main("diffreg_plugin.apps.demo", "demo")
+    run = _lazy_main("diffreg_plugin.bench.demo", "demo")
     return EXIT_ERROR if run is None else run(args)
 
 
 def _cmd_bench(args: argparse.Namespace) -> Any:
     if args.task == "permutation":
-        run = _lazy_main("diffreg_plugin.apps.demo", "bench permutation", "main_permutation")
+        run = _lazy_main("diffreg_plugin.bench.demo", "bench permutation", "main_permutation")
     elif args.task == "cross2d3d":
         run = _lazy_main("diffreg_plugin.bench.runners.registration2d3d", "bench cross2d3d")
     elif args.task == "image2d":

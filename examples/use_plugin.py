@@ -4,7 +4,7 @@ The names come from ``examples/plugin_package`` (distribution ``diffreg-examples
 ``examples_slot_softmax`` (``diffreg_plugin.projections``) and ``examples_partner_mean``
 (``diffreg_plugin.embeddings``). Install it first (``.venv/bin/pip install
 examples/plugin_package``) or put an unpacked copy with its ``.dist-info`` on ``PYTHONPATH``, as
-``tests/test_examples.py`` does. The head is then trained briefly on a synthetic permutation
+``tests/project/test_examples.py`` does. The head is then trained briefly on a synthetic permutation
 problem and sampled, to show that the plug-ins really run.
 
 Run: ``.venv/bin/python examples/use_plugin.py``

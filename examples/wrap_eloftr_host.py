@@ -1,7 +1,7 @@
 """Wrap the ELoFTR-style reference host with an ``image2d`` head on tiny images.
 
-Two 64 x 64 image pairs are made from a random smooth texture with
-``bench.data2d.make_homography_pair`` (a known homography ``H_0to1`` per pair). Training follows
+Each 64 x 64 image pair is a random smooth texture and its warp by a random homography
+(kornia's ``warp_perspective``; the known ``H_0to1`` is the ground truth). Training follows
 ELoFTR's order: ``spvs_coarse`` writes the coarse ground truth into the batch dict, the host
 writes its results into it, and the loss module writes ``data['loss']``; the wrapped head's
 diffusion loss is added there. In evaluation (``eval_mode="replace"``) the refined matrix
@@ -15,16 +15,16 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from kornia.geometry.transform import get_perspective_transform, warp_perspective
 
 import diffreg_plugin as drp
-from diffreg_plugin.bench.data import images2d as data2d
-from diffreg_plugin.bench.hosts.eloftr import ELoFTRHost, ELoFTRHostLoss, spvs_coarse
+from diffreg_plugin.hosts.eloftr import ELoFTRHost, ELoFTRHostLoss, spvs_coarse
 
 torch.set_num_threads(1)
 
 SIZE = 64  # image side (a multiple of 32); the coarse grid is SIZE / 8 = 8 cells per side
 TRAIN_STEPS = 20
-# the smallest host configuration the test suite uses (tests/test_eloftr_host.py)
+# the smallest host configuration the test suite uses (tests/hosts/test_eloftr_host.py)
 TINY_HOST = dict(
     backbone="tiny", d_model=32, n_heads=2, n_layers=2, fine_dim=16, fine_heads=2,
     fine_layers=2, fine_window=5, train_pad_num_gt_min=8,
@@ -42,14 +42,12 @@ def texture(generator: torch.Generator, side: int = 2 * SIZE) -> torch.Tensor:
 
 def make_batch(count: int, generator: torch.Generator) -> dict:
     """A batch dict with ``image0``, ``image1`` (B, 1, SIZE, SIZE) and ``H_0to1`` (B, 3, 3)."""
-    config = data2d.HomographyConfig(
-        size=(SIZE, SIZE), base_side=2 * SIZE, max_rotation_deg=10.0, scale_range=(0.9, 1.1),
-        perspective=0.05, photometric=False,
-    )  # fmt: skip
-    pairs = [
-        data2d.make_homography_pair(texture(generator), config, generator) for _ in range(count)
-    ]
-    return data2d.collate_pairs(pairs)
+    image0 = torch.stack([texture(generator, SIZE)[None] for _ in range(count)])
+    corners = torch.tensor([[0, 0], [SIZE - 1, 0], [SIZE - 1, SIZE - 1], [0, SIZE - 1]]).float()
+    shift = (torch.rand(count, 4, 2, generator=generator) - 0.5) * 0.15 * SIZE
+    H = get_perspective_transform(corners.expand(count, 4, 2), corners + shift)
+    image1 = warp_perspective(image0, H, (SIZE, SIZE), align_corners=True)
+    return {"image0": image0, "image1": image1, "H_0to1": H}
 
 
 def keep_inputs(batch: dict) -> dict:

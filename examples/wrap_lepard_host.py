@@ -18,7 +18,7 @@ import torch
 from diffreg_plugin.adapters.lepard import coarse_matches_to_matrix
 
 import diffreg_plugin as drp
-from diffreg_plugin.bench.hosts.lepard import (
+from diffreg_plugin.hosts.lepard import (
     LepardHost,
     LepardHostLoss,
     make_lepard_batch,

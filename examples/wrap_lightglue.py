@@ -14,21 +14,39 @@ from __future__ import annotations
 import torch
 from diffreg_plugin.adapters.lightglue import gt_matches_from_homography
 from kornia.feature import DISK, LightGlue
+from kornia.geometry.transform import get_perspective_transform, warp_perspective
+from skimage import data as photos
 
 import diffreg_plugin as drp
-from diffreg_plugin.bench.data import images2d
 
 
 def build_matcher() -> tuple[torch.nn.Module, torch.nn.Module, str]:
     # the adapter needs early stopping and point pruning off
     conf = dict(depth_confidence=-1, width_confidence=-1, flash=False)
     try:
-        from diffreg_plugin.bench.hosts.lightglue import load_extractor, load_lightglue
+        from diffreg_plugin.hosts.lightglue import load_extractor, load_lightglue
 
         return load_extractor("disk"), load_lightglue("disk", **conf), "pretrained"
     except FileNotFoundError:
         torch.manual_seed(0)
         return DISK().eval(), LightGlue(features=None, input_dim=128, **conf).eval(), "random"
+
+
+def homography_pairs(count: int, generator: torch.Generator) -> list:
+    """Crops of a photo (scikit-image's ``camera``), each with its warp by a random homography."""
+    photo = torch.from_numpy(photos.camera()).float() / 255
+    h, w = 128, 160
+    corners = torch.tensor([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]]).float()
+    pairs = []
+    for _ in range(count):
+        y, x = (int(torch.randint(0, n - m, (1,), generator=generator)) for n, m in
+                zip(photo.shape, (h, w)))  # fmt: skip
+        image0 = photo[y : y + h, x : x + w][None, None]
+        shift = (torch.rand(1, 4, 2, generator=generator) - 0.5) * 0.2 * torch.tensor([w, h])
+        H = get_perspective_transform(corners[None], corners + shift)
+        image1 = warp_perspective(image0, H, (h, w), align_corners=True)
+        pairs.append({"image0": image0[0], "image1": image1[0], "H_0to1": H[0]})
+    return pairs
 
 
 def lightglue_input(extractor: torch.nn.Module, pair: dict, keypoints: int) -> dict:
@@ -51,8 +69,7 @@ def lightglue_input(extractor: torch.nn.Module, pair: dict, keypoints: int) -> d
 def main() -> None:
     extractor, matcher, weights = build_matcher()
     matcher.requires_grad_(False)  # frozen host: only the head learns
-    config = images2d.HomographyConfig(size=(128, 160), base_side=200)
-    pairs = images2d.HomographyPairs("train", 4, seed=0, config=config)
+    pairs = homography_pairs(4, torch.Generator().manual_seed(0))
     batches = [lightglue_input(extractor, pairs[k], keypoints=128) for k in range(len(pairs))]
 
     head = drp.create_denoiser(

@@ -1,10 +1,5 @@
-"""User-facing commands built on the reference hosts: ``demo``, ``match``, ``register``.
+"""The ``diffreg`` commands ``match`` and ``register``: files in, results out, exit codes.
 
-Each module holds one command's work (the ``diffreg`` CLI imports it on demand); the shipped
-weights they load live in :data:`WEIGHTS_DIR`.
+Each module reads the user's files (:mod:`diffreg_plugin.io`), runs a pipeline
+(:mod:`diffreg_plugin.pipelines`) and writes its outputs; the CLI imports it on demand.
 """
-
-from pathlib import Path
-
-#: The folder of the shipped demo weights (``rigid3d.pt``, ``nonrigid3d.pt``, ``image2d.pt``).
-WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"

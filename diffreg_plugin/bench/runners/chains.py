@@ -45,11 +45,10 @@ def run_3d(
     task: str, checkpoint: Optional[Path] = None, test_pairs: int = 100, seed: int = 0
 ) -> Dict[str, Any]:
     """Every variant of a 3D checkpoint's head on the benchmark's test sets (see module doc)."""
-    from diffreg_plugin.apps import register as register_app
     from diffreg_plugin.bench.runners import registration3d as r3d
     from diffreg_plugin.wrap import unwrap, wrap
 
-    modules, cfg, _ = register_app.load_pipeline(task, checkpoint)
+    modules, cfg, _ = r3d.load_models(task, checkpoint)
     cfg = cfg.replace(test_pairs=test_pairs)
     main = r3d.metric_columns(task)[0]
     result: Dict[str, Any] = {"task": task, "metric": main, "sets": {}}
@@ -65,7 +64,7 @@ def run_3d(
             finally:
                 unwrap(host)
             rows[label] = {
-                **r3d._aggregate(task, per_pair),
+                **r3d.aggregate(task, per_pair),
                 "main": r3d.per_pair_main(task, per_pair),
             }
         base = np.array(rows["soft/ddim steps=1"]["main"])

@@ -1,7 +1,7 @@
 """``diffreg bench lightglue``: a head trained on a frozen pretrained LightGlue, judged against it.
 
 The host is a real matcher: DISK + LightGlue with their pretrained weights, read from local
-files (:mod:`diffreg_plugin.bench.hosts.lightglue`; early stopping and point pruning off, as
+files (:mod:`diffreg_plugin.hosts.lightglue`; early stopping and point pruning off, as
 the ``lightglue`` adapter needs). The host stays frozen; only the head is trained:
 
 1. **cache**: for ``train_pairs`` homography pairs of the training photos (photometric changes,
@@ -67,6 +67,7 @@ from diffreg_plugin.bench.reporting import (
 from diffreg_plugin.bench.runners.matching2d import auc_rows
 from diffreg_plugin.bench.training import warmup_cosine
 from diffreg_plugin.config import Config
+from diffreg_plugin.hosts.lightglue import detect, lightglue_data
 from diffreg_plugin.wrap import unwrap, wrap
 
 __all__ = [
@@ -172,7 +173,7 @@ def build_host(cfg: LightGlueBenchConfig) -> Tuple[nn.Module, nn.Module]:
         raise ValueError(f"features: only 'disk' is benchmarked for now, got {cfg.features!r}")
     conf = dict(depth_confidence=-1, width_confidence=-1, flash=False)
     if cfg.pretrained:
-        from diffreg_plugin.bench.hosts.lightglue import load_extractor, load_lightglue
+        from diffreg_plugin.hosts.lightglue import load_extractor, load_lightglue
 
         extractor, matcher = load_extractor(cfg.features), load_lightglue(cfg.features, **conf)
     else:
@@ -204,7 +205,7 @@ def build_reference_host(
     options = dict(max_num_keypoints=cfg.max_keypoints, detection_threshold=0.0, nms_radius=2)
     conf = dict(depth_confidence=-1, width_confidence=-1, flash=False)
     if cfg.pretrained:
-        from diffreg_plugin.bench.hosts.lightglue import load_extractor, load_lightglue
+        from diffreg_plugin.hosts.lightglue import load_extractor, load_lightglue
 
         try:
             extractor = load_extractor("aliked", model_name="aliked-n16", **options)
@@ -231,14 +232,6 @@ def build_head(cfg: LightGlueBenchConfig, feat_dim: int) -> MatchingMatrixDenois
 
 
 @torch.no_grad()
-def detect(extractor: nn.Module, image: Tensor, max_keypoints: int) -> Tuple[Tensor, Tensor]:
-    """Keypoints (K, 2) pixels (x, y) and descriptors (K, D) of a (1, H, W) gray image."""
-    rgb = image.expand(3, -1, -1)[None]
-    features = extractor(rgb, n=max_keypoints, pad_if_not_divisible=True)[0]
-    return features.keypoints.float(), features.descriptors.float()
-
-
-@torch.no_grad()
 def detect_aliked(extractor: nn.Module, image: Tensor) -> Tuple[Tensor, Tensor]:
     """As :func:`detect` for kornia's ALIKED (its keypoint budget is set when it is built)."""
     features = extractor(image.expand(3, -1, -1)[None])[0]
@@ -249,14 +242,6 @@ def _timed(fn: Any, *args: Any) -> Tuple[Any, float]:
     start = time.perf_counter()
     out = fn(*args)
     return out, time.perf_counter() - start
-
-
-def lightglue_data(k0: Tensor, d0: Tensor, k1: Tensor, d1: Tensor, size_wh: Tensor) -> dict:
-    """One pair as LightGlue's input dict (batch of 1)."""
-    return {
-        "image0": {"keypoints": k0[None], "descriptors": d0[None], "image_size": size_wh[None]},
-        "image1": {"keypoints": k1[None], "descriptors": d1[None], "image_size": size_wh[None]},
-    }
 
 
 @torch.no_grad()

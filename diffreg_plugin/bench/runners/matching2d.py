@@ -7,7 +7,7 @@ learned row:
 =======================  ================================================================
 row                      what it is
 =======================  ================================================================
-host alone               :class:`~diffreg_plugin.bench.hosts.eloftr.ELoFTRHost` trained with
+host alone               :class:`~diffreg_plugin.hosts.eloftr.ELoFTRHost` trained with
                          its own loss only (coarse focal + fine L2)
 Diff-Reg(backbone)       the same host (same initial weights, same batches) trained jointly
                          with the ``image2d`` head through ``wrap(host, "eloftr", head,
@@ -85,14 +85,6 @@ from diffreg_plugin.bench.baselines.classical2d import (
     sift_match,
 )
 from diffreg_plugin.bench.data import images2d as data2d
-from diffreg_plugin.bench.hosts.eloftr import (
-    ELoFTRHost,
-    ELoFTRHostConfig,
-    ELoFTRHostLoss,
-    match_pair,
-    spvs_coarse,
-    train_host,
-)
 from diffreg_plugin.bench.reporting import (
     Progress,
     format_cell,
@@ -104,6 +96,14 @@ from diffreg_plugin.bench.reporting import (
 from diffreg_plugin.config import Config
 from diffreg_plugin.diffusion import q_sample
 from diffreg_plugin.heads.image2d import Image2DDenoiser
+from diffreg_plugin.hosts.eloftr import (
+    ELoFTRHost,
+    ELoFTRHostConfig,
+    ELoFTRHostLoss,
+    match_pair,
+    spvs_coarse,
+    train_host,
+)
 from diffreg_plugin.wrap import get_state, unwrap, wrap
 
 __all__ = [
@@ -147,7 +147,7 @@ class Matching2DConfig(Config):
     batch_size, iterations, lr, weight_decay, warmup: the training budget of every learned
         row (AdamW, linear warm-up then cosine decay, gradient clipping at 1).
     test_pairs: held-out homography pairs.
-    host: :class:`~diffreg_plugin.bench.hosts.eloftr.ELoFTRHostConfig` overrides (its seed is
+    host: :class:`~diffreg_plugin.hosts.eloftr.ELoFTRHostConfig` overrides (its seed is
         the run's seed).
     head_d_model, head_layers, head_heads: the ``image2d`` head. head_read_skip,
         head_read_skip_radius: its ``read_skip`` / ``read_skip_radius`` (the likelihood of the

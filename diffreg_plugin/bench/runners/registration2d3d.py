@@ -6,7 +6,7 @@ budget (iterations, batches, batch order) and seeds for every learned row:
 =====================  ==================================================================
 row                    what it is
 =====================  ==================================================================
-host alone             :class:`~diffreg_plugin.bench.hosts.matr2d3d.Matr2D3DHost` trained
+host alone             :class:`~diffreg_plugin.hosts.matr2d3d.Matr2D3DHost` trained
                        with its own circle loss only
 Diff-Reg(backbone)     the same host (same initial weights, same batches) trained jointly
                        with the ``cross2d3d`` head (embedding ``lifted_procrustes_fourier``)
@@ -78,7 +78,6 @@ from diffreg_plugin import metrics
 from diffreg_plugin._io import atomic_path, write_json
 from diffreg_plugin.api import MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.bench.data import images2d as data2d
-from diffreg_plugin.bench.hosts.matr2d3d import Matr2D3DHost, Matr2D3DHostLoss, make_matr2d3d_batch
 from diffreg_plugin.bench.reporting import (
     Progress,
     format_cell,
@@ -88,6 +87,7 @@ from diffreg_plugin.bench.reporting import (
 )
 from diffreg_plugin.bench.training import warmup_cosine
 from diffreg_plugin.config import Config
+from diffreg_plugin.hosts.matr2d3d import Matr2D3DHost, Matr2D3DHostLoss, make_matr2d3d_batch
 from diffreg_plugin.pnp import weighted_pnp
 from diffreg_plugin.wrap import unwrap, wrap
 

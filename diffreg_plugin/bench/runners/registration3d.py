@@ -7,7 +7,7 @@ training budget and seeds for every learned row:
 =====================  ==================================================================
 row                    what it is
 =====================  ==================================================================
-host alone             :class:`~diffreg_plugin.bench.hosts.lepard.LepardHost` trained with
+host alone             :class:`~diffreg_plugin.hosts.lepard.LepardHost` trained with
                        its own loss only
 Diff-Reg(backbone)     the same host (same initial weights, same batches) trained jointly
                        with the diffusion head (``wrap(host, "lepard", head,
@@ -76,7 +76,6 @@ and ``.png``.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import sys
 import time
@@ -92,14 +91,6 @@ from diffreg_plugin._checks import check_int
 from diffreg_plugin._io import write_json
 from diffreg_plugin.api import MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.bench.data import pairs3d as data3d
-from diffreg_plugin.bench.hosts.lepard import (
-    INPUT_FEATURES,
-    POSITION_FRAMES,
-    LepardHost,
-    LepardHostLoss,
-    add_fpfh,
-    make_lepard_batch,
-)
 from diffreg_plugin.bench.reporting import (
     Progress,
     format_cell,
@@ -111,13 +102,26 @@ from diffreg_plugin.bench.reporting import (
 from diffreg_plugin.bench.training import warmup_cosine
 from diffreg_plugin.config import Config
 from diffreg_plugin.geometry import (
-    extract_matches,
     icp_refine,
     interpolate_flow,
     ransac_procrustes,
-    view_matchability,
 )
-from diffreg_plugin.hypotheses import flow_fitness_score, rigid_fitness_score
+from diffreg_plugin.hosts.lepard import (
+    INPUT_FEATURES,
+    POSITION_FRAMES,
+    LepardHost,
+    LepardHostLoss,
+    add_fpfh,
+    make_lepard_batch,
+)
+from diffreg_plugin.pipelines.registration import (
+    RegistrationConfig,
+    chain_scorer,
+    load_pipeline,
+    pose_check,
+    read_matches,
+    solver_generator,
+)
 from diffreg_plugin.wrap import unwrap, wrap
 
 __all__ = [
@@ -128,18 +132,14 @@ __all__ = [
     "Registration3DConfig",
     "build_head",
     "build_host",
-    "chain_scorer",
     "collate",
     "format_table",
     "lepard_batch",
     "main",
     "make_test_sets",
     "make_train_pairs",
-    "pose_check",
-    "read_matches",
     "run",
     "set_specs",
-    "solver_generator",
     "thresholds",
     "train",
     "versus_baseline",
@@ -211,8 +211,6 @@ class Registration3DConfig(Config):
     (:func:`~diffreg_plugin.geometry.view_matchability`): contact between regions the head
     leaves unmatched counts against a pose. The host rows keep the plain check (its
     dual-softmax confidences carry no matchability, :func:`pose_check`).
-    fitness_refit: refit the shortlisted hypotheses on their inliers before the check (the
-    solver of session 9, with 200 candidates; measured worse).
     flow_fitness_radius: non-rigid best of K: the truncation distance of
     :func:`~diffreg_plugin.hypotheses.flow_fitness_score`, the rows' scorer; 0 = the head's
     own scorer (``isometry``, one chain per pair).
@@ -258,7 +256,6 @@ class Registration3DConfig(Config):
     fitness_candidates: int = 1000
     fitness_radius: float = 0.02
     fitness_matchability: bool = True
-    fitness_refit: bool = False
     flow_fitness_radius: float = 0.05
     nonrigid_combine: str = "rows"
     icp: bool = False
@@ -319,6 +316,10 @@ class Registration3DConfig(Config):
             if not isinstance(entry, str):
                 raise ValueError(f"test_sets: expected str entries, got {entry!r}")
             _parse_set(entry, self.test_rotation_deg)
+
+    def readout(self) -> RegistrationConfig:
+        """The read-out knobs of this config, as ``diffreg register`` takes them."""
+        return RegistrationConfig.from_mapping(dataclasses.asdict(self))
 
 
 def _parse_set(entry: str, default_rotation: float) -> Tuple[str, float, bool]:
@@ -401,7 +402,7 @@ def thresholds(task: str) -> Dict[str, Any]:
 
 
 def _best_of(task: str, cfg: Registration3DConfig) -> str:
-    rows = chain_scorer(task, cfg).get("combine") == "rows"
+    rows = chain_scorer(task, cfg.readout()).get("combine") == "rows"
     return "rows of" if rows else "best of"
 
 
@@ -594,50 +595,6 @@ def train(
     return {"seconds": seconds, "losses": losses, "diffusion_losses": diffusion}
 
 
-# ----- read-out and solvers ---------------------------------------------------------------------
-def read_matches(conf: Tensor, data: dict, threshold: float) -> Tuple[Tensor, Tensor, Tensor]:
-    """Mutual maxima above ``threshold`` of a one-pair matrix (1, M, N).
-
-    Returns:
-        (src (K, 3), tgt (K, 3), index (K, 2)): the matched superpoints and their indices.
-    """
-    m = extract_matches(
-        conf.detach().float(), data["src_mask"], data["tgt_mask"], threshold=threshold,
-        mutual=True,
-    )  # fmt: skip
-    src = data["s_pcd"][0, m.i].float()
-    tgt = data["t_pcd"][0, m.j].float()
-    return src, tgt, torch.stack([m.i, m.j], 1)
-
-
-def pose_check(cfg: Registration3DConfig, data: dict, head_estimate: bool = True) -> Dict[str, Any]:
-    """:func:`ransac_procrustes` keywords of the fitness check of one pair's read-out.
-
-    ``data``: the host's output for one pair (its views ``src_pcd_list`` / ``tgt_pcd_list``,
-    superpoints, masks and ``conf_matrix_pred``). The views and matchability weights are those
-    the best-of-K scorer of :func:`chain_scorer` reads from the same matrix, so that with
-    :func:`solver_generator` the solve returns the pose it scored. ``head_estimate``: the
-    matrix is a head's estimate. The weights need a matrix whose row and column masses say which
-    superpoints match (the heads' Sinkhorn estimates); the host's dual-softmax confidences do
-    not (measured: host-alone RR 0.00 with the weights, 0.6 without), so host rows
-    (``head_estimate`` False) get the plain check.
-    """
-    views = (data["src_pcd_list"][0], data["tgt_pcd_list"][0])
-    weights = None
-    if cfg.fitness_matchability and head_estimate:
-        weights = view_matchability(
-            data["conf_matrix_pred"][0].detach(), data["s_pcd"][0], data["t_pcd"][0], views,
-            data["src_mask"][0].bool(), data["tgt_mask"][0].bool(),
-        )  # fmt: skip
-    return {
-        "clouds": views,
-        "candidates": cfg.fitness_candidates,
-        "fitness_radius": cfg.fitness_radius,
-        "refit": cfg.fitness_refit,
-        "weights": weights,
-    }
-
-
 # ----- per-pair evaluation ----------------------------------------------------------------------
 def _rigid_pair_metrics(
     pair: Any, src_c: Tensor, tgt_c: Tensor, R: Tensor, t: Tensor, has_matches: bool
@@ -719,7 +676,7 @@ def _evaluate_host(
         if task == "rigid3d":
             R, t, inliers = ransac_procrustes(
                 src_c, tgt_c, iterations=cfg.ransac_iterations, tau=cfg.ransac_tau,
-                generator=solver_generator(seed), **pose_check(cfg, data, head_estimate),
+                generator=solver_generator(seed), **pose_check(cfg.readout(), data, head_estimate),
             )  # fmt: skip
             if cfg.icp and bool(inliers.any()):
                 R, t, _ = icp_refine(
@@ -771,7 +728,7 @@ def _evaluate_baseline(
     return rows
 
 
-def _aggregate(task: str, per_pair: Sequence[Dict[str, Any]]) -> Dict[str, Optional[float]]:
+def aggregate(task: str, per_pair: Sequence[Dict[str, Any]]) -> Dict[str, Optional[float]]:
     """Per-set metrics of one row and seed from its per-pair values."""
     thr = thresholds(task)
     out: Dict[str, Optional[float]] = {}
@@ -868,44 +825,11 @@ def _step_costs(models: Dict[str, Tuple[torch.nn.Module, Any]], batch: dict, rou
     return out
 
 
-def chain_scorer(task: str, cfg: Registration3DConfig, seed: int = 0) -> Dict[str, Any]:
-    """The best-of-K rows' scorer keywords, the views read from ``cond.extras["clouds"]``.
-
-    Rigid with the fitness check: the chain whose pose (the read-out's own solver) fits the
-    views best (:func:`rigid_fitness_score`), its triplets drawn from a generator seeded with
-    ``seed``. Solve the picked chain's read-out with that same generator seed
-    (:func:`solver_generator`): a fresh draw would judge other triplets and lose the pose that
-    won (measured: best of 8 0.81 instead of 0.91 RR on 3DMatch-like pairs). Non-rigid: by how
-    closely the flow lays the source view on the target view (:func:`flow_fitness_score`),
-    each superpoint's row from the chain that fits best around it (``nonrigid_combine="rows"``)
-    or one chain per pair. ``fitness_candidates`` 1 / ``flow_fitness_radius`` 0: the head's
-    configured scorer.
-    """
-    if task == "nonrigid3d" and cfg.flow_fitness_radius > 0:
-        scorer = functools.partial(flow_fitness_score, radius=cfg.flow_fitness_radius)
-        return {"scorer": scorer, "combine": cfg.nonrigid_combine}
-    if task != "rigid3d" or cfg.fitness_candidates == 1:
-        return {}
-    scorer = functools.partial(
-        rigid_fitness_score, radius=cfg.ransac_tau, fitness_radius=cfg.fitness_radius,
-        hypotheses=cfg.ransac_iterations, candidates=cfg.fitness_candidates,
-        refit=cfg.fitness_refit, matchability=cfg.fitness_matchability, seed=seed,
-    )  # fmt: skip
-    return {"scorer": scorer}
-
-
-def solver_generator(seed: int) -> torch.Generator:
-    """The generator of the rigid pose solver's triplets: the one the best-of-K scorer of
-    :func:`chain_scorer` draws from, so the pose solved from the picked chain is the pose the
-    scorer judged."""
-    return torch.Generator().manual_seed(int(seed))
-
-
 def head_rows(
     task: str, cfg: Registration3DConfig, seed: int = 0
 ) -> Dict[str, Tuple[int, Dict[str, Any]]]:
     """Row key -> (num_steps, sample_kwargs) of the rows that sample with the head."""
-    scorer = chain_scorer(task, cfg, seed)
+    scorer = chain_scorer(task, cfg.readout(), seed)
     return {
         "steps1": (1, {}),
         "stepsk": (cfg.steps, {}),
@@ -953,6 +877,27 @@ def evaluate_rows(
 
 
 # ----- the runner -------------------------------------------------------------------------------
+#: Fields of saved configs that this config no longer has (switched-off experiments).
+RETIRED_FIELDS = frozenset({"fitness_refit"})
+
+
+def load_models(
+    task: str, checkpoint: Optional[Path] = None
+) -> Tuple[Dict[str, torch.nn.Module], Registration3DConfig, Dict[str, Any]]:
+    """A checkpoint's modules (default: the shipped ones), the config they were trained with
+    (the metadata's ``"config"``; else the full-mode defaults with the host's width) and the
+    metadata."""
+    modules, _, metadata = load_pipeline(task, checkpoint)
+    saved = metadata.get("config")
+    if saved is None:
+        return modules, make_config(d_model=int(modules["host"].config.d_model)), metadata
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()}
+    cfg = Registration3DConfig.from_dict(
+        {k: v for k, v in values.items() if k not in RETIRED_FIELDS}
+    )
+    return modules, cfg, metadata
+
+
 def make_config(quick: bool = False, **overrides: Any) -> Registration3DConfig:
     """The full-mode config, or the quick one, with ``overrides`` (strict keys)."""
     base = Registration3DConfig()
@@ -1069,7 +1014,7 @@ def _run(
                 bar.update, rows=rows,
             )  # fmt: skip
             for row in rows:
-                per_seed[name][row].append(_aggregate(task, results[row]))
+                per_seed[name][row].append(aggregate(task, results[row]))
                 per_pair[name][row].append(results[row])
         bar.close()
 
@@ -1291,7 +1236,7 @@ def main(args: Any) -> int:
         field: value for key, field in options.items()
         if (value := getattr(args, key, None)) is not None
     }  # fmt: skip
-    for flag in ("hold_out_scans", "icp", "fitness_refit"):
+    for flag in ("hold_out_scans", "icp"):
         if getattr(args, flag, False):
             overrides[flag] = True
     if getattr(args, "fitness_unweighted", False):

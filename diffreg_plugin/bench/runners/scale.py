@@ -4,7 +4,7 @@ The paper's anchor: Diff-Reg took 164.2 ms per ScanNet pair against Efficient Lo
 6.4 times its host. This benchmark measures, side by side in one process (medians of repeats,
 the repeats interleaved so that load from other processes hits every row alike):
 
-1. ``overhead``: the ELoFTR-style reference host (:mod:`diffreg_plugin.bench.hosts.eloftr`,
+1. ``overhead``: the ELoFTR-style reference host (:mod:`diffreg_plugin.hosts.eloftr`,
    configured as ELoFTR at 640 x 480: resnet18 to stride 8, d = 256, 8 heads, 4 aggregated
    attention layers with s = 4, so 60 x 80 = 4800 coarse cells per image; a stand-in of that
    cost when the module is missing) alone, and wrapped with a head in ``eval_mode="shadow"``
@@ -199,14 +199,14 @@ def build_host(settings: dict, host: str = "auto") -> tuple[nn.Module, str]:
     options = dict(settings["host"])
     if host in ("auto", "reference"):
         try:
-            from diffreg_plugin.bench.hosts.eloftr import ELoFTRHost
+            from diffreg_plugin.hosts.eloftr import ELoFTRHost
         except ImportError:
             if host == "reference":
                 raise
         else:
             with _seeded(0):
                 model = ELoFTRHost(**options).eval()
-            return model, "reference ELoFTR-style host (diffreg_plugin.bench.hosts.eloftr), " + (
+            return model, "reference ELoFTR-style host (diffreg_plugin.hosts.eloftr), " + (
                 ", ".join(f"{k}={v}" for k, v in options.items())
             )
     with _seeded(0):

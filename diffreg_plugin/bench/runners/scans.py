@@ -7,12 +7,12 @@ pyvista and pybullet_data are modelled shapes). From it the runner cuts pairs of
 outliers) in two rotation ranges, up to 45 degrees and the whole of SO(3), and registers each
 pair five ways:
 
-- ``learned``: :func:`~diffreg_plugin.apps.register.register_clouds` without ICP (the learned
-  correspondences, best of 8 chains, and RANSAC alone);
+- ``learned``: :func:`~diffreg_plugin.pipelines.registration.register_clouds` without ICP
+  (the learned correspondences, best of 8 chains, and RANSAC alone);
 - ``one_chain``: one sampling chain instead of the default best of 8, plus ICP;
 - ``learned_icp``: the default best of 8 chains plus ICP (``diffreg register``'s default);
 - ``fallback``: the same plus ``--fallback fpfh`` (the better of the two poses by
-  :func:`~diffreg_plugin.apps.register.pose_overlap`);
+  :func:`~diffreg_plugin.pipelines.registration.pose_overlap`);
 - ``fpfh``: Open3D's FPFH + RANSAC + ICP alone (:func:`~diffreg_plugin.bench.baselines.
   classical3d.fpfh_ransac`).
 
@@ -60,8 +60,8 @@ FPFH_VOXEL = 0.03
 
 
 def _register(row: str, pair: Any, checkpoint: Optional[Path], seed: int) -> Dict[str, Any]:
-    from diffreg_plugin.apps.register import register_clouds
-    from diffreg_plugin.bench.baselines.classical3d import fpfh_ransac
+    from diffreg_plugin.pipelines.fpfh import fpfh_ransac
+    from diffreg_plugin.pipelines.registration import register_clouds
 
     start = time.perf_counter()
     if row == "fpfh":

@@ -13,11 +13,11 @@ example pairs come from held-out meshes). It saves the three modules (``host_alo
 stored in float16 to keep the files small, with the config and the training record as metadata.
 
 The ``image2d`` task (:func:`train_image2d`, the weights of ``diffreg match``) trains the
-reference ELoFTR-style host (:class:`~diffreg_plugin.bench.hosts.eloftr.ELoFTRHost`,
+reference ELoFTR-style host (:class:`~diffreg_plugin.hosts.eloftr.ELoFTRHost`,
 :data:`IMAGE2D_HOST`) jointly with the ``image2d`` Diff-Reg head (:data:`IMAGE2D_HEAD`) through
 ``wrap(host, "eloftr", head, loss_module=loss)`` on the homography pairs of
 :class:`~diffreg_plugin.bench.data.images2d.HomographyPairs` (``split="train"``: the training photos
-only), with the host's recipe (:func:`~diffreg_plugin.bench.hosts.eloftr.train_host`: AdamW,
+only), with the host's recipe (:func:`~diffreg_plugin.hosts.eloftr.train_host`: AdamW,
 warm-up, cosine decay, clipping); it then scores the host's own matches and the head's on
 held-out pairs (``split="test"``: photos never seen in training) and saves ``host`` and
 ``head`` to ``image2d.pt`` with the scores in the metadata.
@@ -38,8 +38,8 @@ from typing import Any, Dict, Optional, Sequence, Tuple
 
 import torch
 
-from diffreg_plugin.apps import WEIGHTS_DIR
 from diffreg_plugin.bench.runners import registration3d as r3d
+from diffreg_plugin.hosts.zoo import WEIGHTS_DIR
 
 #: Every task this script trains: the 3D registration tasks and the 2D matcher of
 #: ``diffreg match``.
@@ -182,7 +182,7 @@ def evaluate_image2d(
 ) -> Dict[str, float]:
     """Score the matches of ``host`` (``head=None``) or of host + head on homography pairs.
 
-    Each pair goes through :func:`~diffreg_plugin.apps.match.match_tensors` (the code path
+    Each pair goes through :func:`~diffreg_plugin.pipelines.matching.match_tensors` (the code path
     of ``diffreg match``). Scores (means over pairs): ``precision`` (share of coarse matches
     within 8 px, one cell, of the ground-truth warp, pairs with no match count 0),
     ``precision_fine_3px`` (refined matches within 3 px), ``matches`` (per pair) and the
@@ -196,10 +196,10 @@ def evaluate_image2d(
     Returns:
         The scores (floats).
     """
-    from diffreg_plugin.apps.match import match_tensors
     from diffreg_plugin.bench.baselines.classical2d import estimate_homography
     from diffreg_plugin.bench.data.images2d import apply_homography
     from diffreg_plugin.metrics import homography_auc, homography_corner_error
+    from diffreg_plugin.pipelines.matching import match_tensors
 
     prec, prec_f, counts, errors = [], [], [], []
     for k in range(len(pairs)):
@@ -239,7 +239,7 @@ def train_image2d(out_dir: Path, *, seed: int = 0, progress: bool = True, **over
     The host (:data:`IMAGE2D_HOST`) and head (:data:`IMAGE2D_HEAD`, ``feat_dim`` = the host's
     ``d_model``) are built under ``torch.manual_seed(seed)``, wrapped with the ``eloftr``
     adapter (the diffusion loss is added to the host's ``data['loss']``), and trained with
-    :func:`~diffreg_plugin.bench.hosts.eloftr.train_host` on batches of training-photo
+    :func:`~diffreg_plugin.hosts.eloftr.train_host` on batches of training-photo
     homography pairs (:data:`IMAGE2D_TRAINING`), on one thread. Then the host alone, the head
     from noise and the head warm-started are scored on held-out pairs
     (:func:`evaluate_image2d`), and ``host`` + ``head`` (unwrapped) are saved in float16 with
@@ -256,8 +256,8 @@ def train_image2d(out_dir: Path, *, seed: int = 0, progress: bool = True, **over
     """
     from diffreg_plugin.api import create_denoiser
     from diffreg_plugin.bench.data.images2d import HomographyPairs
-    from diffreg_plugin.bench.hosts.eloftr import ELoFTRHost, ELoFTRHostLoss, train_host
     from diffreg_plugin.checkpoint import save_modules
+    from diffreg_plugin.hosts.eloftr import ELoFTRHost, ELoFTRHostLoss, train_host
     from diffreg_plugin.wrap import unwrap, wrap
 
     unknown = sorted(set(overrides) - set(IMAGE2D_TRAINING))

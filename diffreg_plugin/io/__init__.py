@@ -1,0 +1,1 @@
+"""Readers of users' files: point clouds and meshes (:mod:`.pointclouds`), images."""
