@@ -1,4 +1,4 @@
-"""Issue 14, classes 1 and 6: outputs never destroy data, paths are checked first, CLI hygiene."""
+"""Output files never destroy data, paths are checked before any work, CLI messages are clean."""
 
 from __future__ import annotations
 

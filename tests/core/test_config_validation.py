@@ -1,4 +1,4 @@
-"""Issue 14, classes 2 and 3: every numeric config field validated; checkpoints that cannot lie."""
+"""Every numeric config field is validated; checkpoints whose config and weights disagree fail."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Fast paths of issue 5 (speed, memory, scale) against their reference paths, and a smoke run
+"""Fast paths (speed, memory, scale) against their reference paths, and a smoke run
 of ``diffreg bench-scale --quick``.
 
 - ``sinkhorn(impl="exp")`` (stabilised exp domain) equals ``impl="log"`` to tight tolerance on
@@ -269,7 +269,7 @@ def test_in_place_step_equals_out_of_place_bitwise(spacing, eta):
 def _reference_sample(
     head, cond, num_steps, init=None, start_t=None, generator=None, eta=0.0, spacing=None
 ):
-    """``sample`` as it was: out-of-place steps, every step taken (the pre-issue-5 loop),
+    """``sample`` as it was: out-of-place steps, every step taken (the plain loop),
     with the head's ``x0_update`` and ``renoise`` written out."""
     cfg = head.config
 

@@ -1,4 +1,4 @@
-"""Issue 13 groundwork: the Lepard-style host made invariant to rotations of either cloud."""
+"""The Lepard-style host made invariant to rotations of either cloud (frames, FPFH inputs)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Issue 14, class 4: mesh headers and image files are checked before they are trusted."""
+"""Mesh headers and image files are checked before they are trusted (sizes, counts, formats)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from diffreg_plugin import cli
-from diffreg_plugin.bench.data.pairs3d import read_mesh_file
-from diffreg_plugin.io import images as match_app
+from diffreg_plugin.io import images
+from diffreg_plugin.io.pointclouds import read_mesh_file
 
 PLY_XYZ = "property float x\nproperty float y\nproperty float z\nend_header\n"
 
@@ -55,26 +55,26 @@ def _save(tmp_path, array, mode=None, name="img.png"):
 
 def test_16_bit_and_signed_images_use_their_real_range(tmp_path):
     ramp = np.linspace(0, 65535, 64 * 48).reshape(48, 64).astype(np.uint16)
-    image, _ = match_app.load_image(_save(tmp_path, ramp), "IMG0", 0)
+    image, _ = images.load_image(_save(tmp_path, ramp), "IMG0", 0)
     assert abs(float(image.max()) - 1.0) < 1e-6 and float(image.min()) == 0.0
     assert len(np.unique(image.numpy().round(4))) > 1000  # not saturated at 255 / 65535
     signed = np.linspace(-70000, 70000, 64 * 48).reshape(48, 64).astype(np.int32)
-    image, _ = match_app.load_image(_save(tmp_path, signed, "I", name="s.tif"), "IMG0", 0)
+    image, _ = images.load_image(_save(tmp_path, signed, "I", name="s.tif"), "IMG0", 0)
     assert float(image.min()) == 0.0 and abs(float(image.max()) - 1.0) < 1e-6
     assert 0.45 < float(image[0, 24, 32]) < 0.55  # the middle of the range, not clipped
 
 
 def test_huge_images_are_refused_from_the_header(tmp_path, monkeypatch):
     path = _save(tmp_path, np.zeros((48, 64), dtype=np.uint8))
-    monkeypatch.setattr(match_app, "MAX_PIXELS", 1000)
+    monkeypatch.setattr(images, "MAX_PIXELS", 1000)
     with pytest.raises(ValueError, match="is 64 x 48 = 0 megapixels; images above 0 megapix"):
-        match_app.load_image(path, "IMG0", 0)
+        images.load_image(path, "IMG0", 0)
     from PIL import Image
 
-    monkeypatch.setattr(match_app, "MAX_PIXELS", 10**12)
+    monkeypatch.setattr(images, "MAX_PIXELS", 10**12)
     monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 100)  # PIL's own bomb guard: 2x -> error
     with pytest.raises(ValueError, match="IMG0: .* is not a readable image"):
-        match_app.load_image(path, "IMG0", 0)
+        images.load_image(path, "IMG0", 0)
 
 
 # ----- registration numerics (class 5) -------------------------------------------------------

@@ -30,9 +30,8 @@ points with a point of the other view within ``overlap_radius`` under the ground
 smaller of the two directions. Every function takes an explicit seed and uses its own
 ``np.random.Generator``; pair ``i`` of a call depends only on ``(seed, i)``, not on ``n_pairs``.
 
-Users can bring their own data: :func:`load_point_cloud` reads PLY (ASCII, binary little/big
-endian), OBJ, OFF, STL (ASCII, binary), XYZ/TXT/PTS/CSV and NPY, sampling the surface of files
-that hold faces, and :func:`pairs_from_files` builds pairs from such files.
+Users can bring their own data: :func:`pairs_from_files` builds pairs from their files, read by
+:mod:`diffreg_plugin.io.pointclouds` (PLY, OBJ, OFF, STL, XYZ/TXT/PTS/CSV, NPY).
 """
 
 from __future__ import annotations
@@ -51,7 +50,6 @@ from diffreg_plugin.io.pointclouds import (
     as_rng,
     check_points,
     fan_triangulate,
-    load_point_cloud,
     normalize_unit_diameter,
     read_mesh_file,
     sample_surface,
@@ -70,15 +68,11 @@ __all__ = [
     "available_meshes",
     "gt_correspondences",
     "load_mesh",
-    "load_point_cloud",
     "make_nonrigid_pairs",
     "make_rigid_pairs",
     "mesh_split",
-    "normalize_unit_diameter",
     "overlap_ratio",
     "pairs_from_files",
-    "read_mesh_file",
-    "sample_surface",
 ]
 
 #: Named overlap ranges (fractions): the benchmarks these pairs imitate ("partial": the
@@ -163,11 +157,7 @@ def _check_overlap_range(overlap_range: object) -> Tuple[float, float]:
 
 
 # --------------------------------------------------------------------------------------------
-# File readers (numpy only)
-# --------------------------------------------------------------------------------------------
-
-# --------------------------------------------------------------------------------------------
-# Surfaces, normalisation, sampling
+# Rotations (the surfaces and their sampling are in diffreg_plugin.io.pointclouds)
 # --------------------------------------------------------------------------------------------
 
 

@@ -63,10 +63,10 @@ IMAGE2D_TRAINING: Dict[str, Any] = {
 }  # fmt: skip
 
 #: Overrides of the benchmark's full-mode config for the shipped models, per task (width 72
-#: keeps a task's three modules near 1.4 MB in float16). rigid3d: the full-SO(3) recipe of
-#: issue 13 (a rotation-invariant host: FPFH inputs, principal-axis codes in self-attention
+#: keeps a task's three modules near 1.4 MB in float16). rigid3d: the full-SO(3) recipe
+#: (a rotation-invariant host: FPFH inputs, principal-axis codes in self-attention
 #: only; training rotations over all of SO(3); the real scan held out; ICP in the learned rows;
-#: the test sets of the README's SO(3) table). nonrigid3d: the benchmark's defaults.
+#: the test sets of the SO(3) table in docs/RESULTS.md). nonrigid3d: the benchmark's defaults.
 DEMO_CONFIG: Dict[str, Dict[str, Any]] = {
     "rigid3d": {
         "host_features": "fpfh", "host_frame": "local", "train_rotation_deg": 180.0,
