@@ -78,7 +78,7 @@ import torch
 from torch import Tensor, nn
 
 from diffreg_plugin.adapter import Adapter, HostCheckError, TapData, bind_arguments, host_condition
-from diffreg_plugin.api import MatchingCondition
+from diffreg_plugin.condition import MatchingCondition
 from diffreg_plugin.projections import dual_softmax
 from diffreg_plugin.registry import ADAPTERS
 

@@ -21,8 +21,8 @@ The adapter hooks ``coarse_matching`` (the name is configurable):
   trains the host's backbone and transformer too), ``mask0/mask1`` = its masks,
   ``pos0/pos1`` = ``data['s_pcd']`` / ``data['t_pcd']``, ``prior`` = the host's ``conf_matrix``
   (detached); the rotary codes travel in ``cond.extras['src_pe'/'tgt_pe']`` for heads that want
-  them, and the views (``data['src_pcd_list']`` / ``['tgt_pcd_list']``, when present) in
-  ``cond.extras['clouds']`` for the ``rigid_fitness`` and ``flow_fitness`` scorers;
+  them, and the views (``data['src_pcd_list']`` / ``['tgt_pcd_list']``, when present) are
+  ``cond.views`` for the ``rigid_fitness`` and ``flow_fitness`` scorers;
 - ground truth: ``data['coarse_matches']`` as a dense 0/1 (B, M, N) matrix; no key, no loss;
 - training: the diffusion loss is added to the loss module's ``'loss'`` and reported, detached,
   under ``'loss_diffreg'`` (wrap with ``loss_module=<the MatchMotionLoss instance>``: in
@@ -50,8 +50,9 @@ from diffreg_plugin.adapter import (
     bind_arguments,
     resolve_submodule,
 )
-from diffreg_plugin.api import MatchingCondition, SampleOutput
+from diffreg_plugin.condition import MatchingCondition, Views
 from diffreg_plugin.registry import ADAPTERS
+from diffreg_plugin.sampling import SampleOutput
 
 __all__ = ["LepardAdapter", "LEPARD_MATCHING_PARAMS", "coarse_matches_to_matrix"]
 
@@ -242,12 +243,13 @@ class LepardAdapter(Adapter):
         # an item with no valid point gives NaN in a -inf-masked dual softmax
         prior = torch.nan_to_num(prior, nan=0.0, posinf=0.0, neginf=0.0)
         extras = {k: a[k] for k in ("src_pe", "tgt_pe") if isinstance(a[k], Tensor)}
+        views = None
         if "src_pcd_list" in data and "tgt_pcd_list" in data:  # the views, for the fitness scorers
-            extras["clouds"] = tuple(zip(data["src_pcd_list"], data["tgt_pcd_list"]))
+            views = Views(tuple(data["src_pcd_list"]), tuple(data["tgt_pcd_list"]))
         cond = MatchingCondition(
             feats0, feats1, mask0, mask1,
             pos0=pos["s_pcd"].to(feats0.dtype), pos1=pos["t_pcd"].to(feats0.dtype),
-            prior=prior, extras=extras,
+            prior=prior, extras=extras, views=views,
         )  # fmt: skip
         B, M, N = cond.shape
         gt = data.get(self.gt_key) if module.training else None  # evaluation needs no target

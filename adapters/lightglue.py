@@ -41,8 +41,8 @@ import torch
 from torch import Tensor, nn
 
 from diffreg_plugin.adapter import Adapter, HostCheckError, TapData, bind_arguments, host_condition
-from diffreg_plugin.api import SampleOutput
 from diffreg_plugin.registry import ADAPTERS
+from diffreg_plugin.sampling import SampleOutput
 
 __all__ = [
     "LightGlueAdapter",

@@ -99,8 +99,9 @@ from diffreg_plugin.adapter import (
     bind_arguments,
     resolve_submodule,
 )
-from diffreg_plugin.api import MatchingCondition, SampleOutput
+from diffreg_plugin.condition import MatchingCondition
 from diffreg_plugin.registry import ADAPTERS
+from diffreg_plugin.sampling import SampleOutput
 
 __all__ = ["MATR_COARSE_MATCHING_PARAMS", "Matr2D3DAdapter"]
 

@@ -14,6 +14,7 @@ from diffreg_plugin.api import (
     MatchingMatrixDenoiser,
     SampleOutput,
     Tokens,
+    Views,
     create_denoiser,
 )
 from diffreg_plugin.diffusion import DDIMSampler, NoiseSchedule, q_sample, sample_noise
@@ -70,6 +71,7 @@ __all__ = [
     "Registry",
     "SampleOutput",
     "Tokens",
+    "Views",
     "WrapState",
     "add_diffusion_loss",
     "apply_transform",

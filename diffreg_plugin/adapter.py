@@ -28,7 +28,8 @@ from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple, Optional
 from torch import Tensor, nn
 
 if TYPE_CHECKING:
-    from diffreg_plugin.api import MatchingCondition, SampleOutput
+    from diffreg_plugin.condition import MatchingCondition
+    from diffreg_plugin.sampling import SampleOutput
 
 __all__ = ["Adapter", "HostCheckError", "TapData", "bind_arguments", "host_condition"]
 
@@ -63,7 +64,7 @@ def host_condition(
     it, a hint)``, e.g. ``{"feats0": ("feat_c0", "check data['image0'] for NaN pixels")}``: a
     ``ValueError`` about that field is raised again as ``"feat_c0: <message> (<hint>)"``.
     """
-    from diffreg_plugin.api import MatchingCondition
+    from diffreg_plugin.condition import MatchingCondition
 
     try:
         return MatchingCondition(*args, **kwargs)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from typing import Optional
 
 import torch
@@ -144,28 +143,3 @@ class InterleavedTransformer(nn.Module):
             else:
                 tok0, tok1 = layer(tok0, tok1, mask1), layer(tok1, tok0, mask0)
         return tok0, tok1
-
-
-class TimestepEmbedding(nn.Module):
-    """Sinusoidal embedding of integer timesteps followed by a 2-layer MLP: (B,) -> (B, d)."""
-
-    def __init__(self, d_model: int, max_period: float = 10000.0) -> None:
-        super().__init__()
-        self.d_model = d_model
-        self.max_period = max_period
-        self.mlp = nn.Sequential(
-            nn.Linear(d_model, d_model), nn.SiLU(), nn.Linear(d_model, d_model)
-        )
-
-    def forward(self, t: Tensor) -> Tensor:
-        half = self.d_model // 2
-        freqs = torch.exp(
-            -math.log(self.max_period)
-            * torch.arange(half, device=t.device, dtype=torch.float32)
-            / half
-        )
-        angles = t.float()[:, None] * freqs[None]
-        emb = torch.cat([torch.cos(angles), torch.sin(angles)], dim=-1)
-        if self.d_model % 2:
-            emb = F.pad(emb, (0, 1))
-        return self.mlp(emb.to(self.mlp[0].weight.dtype))

@@ -34,7 +34,7 @@ import torch
 from torch import nn
 
 from diffreg_plugin._io import atomic_path
-from diffreg_plugin.api import MatchingMatrixDenoiser
+from diffreg_plugin.denoiser import MatchingMatrixDenoiser
 from diffreg_plugin.registry import DENOISERS
 
 __all__ = [

@@ -301,14 +301,6 @@ def build_parser() -> argparse.ArgumentParser:
         "best around it (rows, default) or one chain per pair (best)",
     )
     task.add_argument(
-        "--head-wrong-matches",
-        type=_share,
-        default=None,
-        metavar="SHARE",
-        help="rigid3d/nonrigid3d: share of the head's training items whose noisy input is "
-        "built with wrong matches injected (wrong_match_share; default 0)",
-    )
-    task.add_argument(
         "--hold-out-scans",
         action="store_true",
         help="rigid3d/nonrigid3d: keep the real scans (the Stanford bunny) out of training",

@@ -33,7 +33,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from diffreg_plugin.api import DenoiseOutput, MatchingCondition, MatchingMatrixDenoiser
+from diffreg_plugin.condition import MatchingCondition
+from diffreg_plugin.denoiser import DenoiseOutput, MatchingMatrixDenoiser
 
 __all__ = ["DEFAULT_BUCKETS", "compile_denoiser", "decompile_denoiser", "is_compiled"]
 

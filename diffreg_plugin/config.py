@@ -20,11 +20,19 @@ class Config:
     ``bool`` or ``str`` (or ``Optional`` of one) is checked for its type (an int is never a bool,
     a float is finite), and the fields named in ``BOUNDS`` for their range; a subclass with its
     own ``__post_init__`` calls ``super().__post_init__()`` first.
+
+    Options a later version removed are named in ``RETIRED`` with the values that meant "off":
+    loading a saved config (:meth:`from_dict`, :meth:`from_json`) drops such a key silently
+    when it holds one of them and refuses any other value (the saved model relied on the
+    removed behaviour); setting one (construction, :meth:`replace`) raises, naming the key.
     """
 
     #: field -> (low, high): the closed range of an int or float field; None = unbounded.
     #: A float field whose low is the string "> 0" must be strictly positive.
     BOUNDS: ClassVar[Mapping[str, tuple]] = {}
+
+    #: removed option -> the values it could hold while off (e.g. ``{"refit": (False,)}``).
+    RETIRED: ClassVar[Mapping[str, tuple]] = {}
 
     def __post_init__(self) -> None:
         self.validate_fields()
@@ -70,6 +78,11 @@ class Config:
     def check_keys(cls, keys: Any) -> None:
         known = cls.field_names()
         for key in keys:
+            if key in cls.RETIRED and key not in known:
+                raise ValueError(
+                    f"{cls.__name__}: option {key!r} was removed (a switched-off experiment "
+                    "that measured no better); drop it"
+                )
             if key not in known:
                 close = difflib.get_close_matches(key, known, n=1)
                 hint = f"; did you mean {close[0]!r}?" if close else ""
@@ -79,7 +92,32 @@ class Config:
                 )
 
     @classmethod
+    def drop_retired(cls, values: Mapping[str, Any]) -> dict[str, Any]:
+        """``values`` without the :attr:`RETIRED` keys that hold an off value.
+
+        Raises:
+            ValueError: a retired key holds another value, naming the key and its off values.
+        """
+        out = dict(values)
+        known = cls.field_names()
+        for key, off in cls.RETIRED.items():
+            if key not in out or key in known:
+                continue
+            value = out.pop(key)
+            if not any(value == v and isinstance(value, bool) == isinstance(v, bool) for v in off):
+                allowed = " or ".join(repr(v) for v in off)
+                raise ValueError(
+                    f"{cls.__name__}: option {key!r} was removed (a switched-off experiment "
+                    f"that measured no better); a saved config loads only with it off "
+                    f"({allowed}), got {value!r}"
+                )
+        return out
+
+    @classmethod
     def from_dict(cls: type[C], values: Mapping[str, Any]) -> C:
+        """Build from a mapping of field values (a saved config): strict keys, retired ones
+        dropped at their off values (:meth:`drop_retired`)."""
+        values = cls.drop_retired(values)
         cls.check_keys(values)
         return cls(**values)  # type: ignore[call-arg]
 

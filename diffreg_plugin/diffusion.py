@@ -201,63 +201,6 @@ def sample_noise(
     return eps.to(device=target, dtype=dtype)
 
 
-# ----- training inputs ---------------------------------------------------------------------------
-def inject_wrong_matches(
-    x0: Tensor,
-    mask0: Tensor,
-    mask1: Tensor,
-    ratio: Tensor,
-    *,
-    generator: Optional[torch.Generator] = None,
-) -> Tensor:
-    """``x0`` with some rows moved to random columns, so that about ``ratio`` of its matches
-    are wrong: the kind of input a sampling step gets from an estimate with outliers.
-
-    Each valid row is picked with the probability ``q = r n / (V (1 - r) + r n)`` (``n`` the
-    item's matches, ``V`` its valid rows), which makes the expected share of wrong matches
-    ``r``; a picked row loses its match and gets a valid column drawn uniformly among those
-    without a surviving match (two rows drawing one column: the first keeps it), so a partial
-    permutation stays one, like every hard estimate. Items without matches are unchanged.
-
-    Args:
-        x0: 0/1 partial permutation, (B, M, N) floating.
-        mask0: valid rows (B, M) bool. mask1: valid columns (B, N) bool.
-        ratio: target share of wrong matches per item, (B,) in [0, 1).
-        generator: random generator (its device draws; the global stream is untouched).
-
-    Returns:
-        (B, M, N) 0/1 in ``x0``'s dtype; ``x0`` is not modified.
-    """
-    sizes: dict = {}
-    check_tensor("x0", x0, ("B", "M", "N"), sizes=sizes, floating=True)
-    check_tensor("mask0", mask0, ("B", "M"), sizes=sizes, dtype=torch.bool)
-    check_tensor("mask1", mask1, ("B", "N"), sizes=sizes, dtype=torch.bool)
-    check_tensor("ratio", ratio, ("B",), sizes=sizes, floating=True)
-    B, M, N = x0.shape
-    if B == 0 or M == 0 or N == 0:
-        return x0.clone()
-    where = generator.device if generator is not None else x0.device
-    ones = x0 > 0.5
-    n = (ones.any(-1) & mask0).sum(-1).to(torch.float64)
-    valid = mask0.sum(-1).to(torch.float64)
-    r = ratio.to(torch.float64).clamp(0.0, 1.0)
-    q = (r * n / (valid * (1 - r) + r * n).clamp_min(1e-12)).to(x0.device)
-    pick = torch.rand(B, M, generator=generator, device=where, dtype=torch.float64).to(x0.device)
-    pick = (pick < q[:, None]) & mask0
-    kept = ones & ~pick[..., None]
-    free = mask1 & ~kept.any(dim=1)  # valid columns without a surviving match, (B, N)
-    weights = free.to(torch.float64)
-    weights[~free.any(-1)] = 1.0  # no free column: any draw, masked out below
-    col = torch.multinomial(weights.to(where), M, replacement=True, generator=generator)
-    moved = torch.zeros_like(ones).scatter_(2, col.to(x0.device)[..., None], True)
-    moved &= pick[..., None] & free[:, None, :]
-    # Two rows moved to one column: the first keeps it.
-    rows = torch.arange(M, device=x0.device)[None, :, None]
-    moved &= rows == moved.to(torch.int8).argmax(dim=1, keepdim=True)
-    out = (kept | moved) & mask0[..., None] & mask1[:, None, :]
-    return out.to(x0.dtype)
-
-
 # ----- forward process ---------------------------------------------------------------------------
 class QSample(NamedTuple):
     """``x_t`` the noised matrix, same shape as x0; ``noise`` the noise that was used."""
@@ -374,6 +317,7 @@ class DDIMSampler:
         self.prev_timesteps: Optional[Tensor] = None
         self._alpha: list[float] = []
         self._alpha_prev: list[float] = []
+        self._prev: list[int] = []  # prev_timesteps as ints: read without a tensor (export)
 
     def set_timesteps(
         self, num_steps: int, spacing: str = "trailing", start_t: Optional[int] = None
@@ -443,6 +387,7 @@ class DDIMSampler:
         table = self.schedule.alphas_cumprod.detach().to("cpu", torch.float64)
         self._alpha = [float(table[s]) for s in steps]
         self._alpha_prev = [1.0 if p < 0 else float(table[p]) for p in prev]
+        self._prev = [int(p) for p in prev]
         return self.timesteps
 
     def _check_index(self, index: int) -> None:
@@ -537,7 +482,7 @@ class DDIMSampler:
                 )
         c_x0, c_xt, sigma = self.coefficients(index, eta)
         x0 = x0_pred.to(x_t.dtype)
-        if int(self.prev_timesteps[index]) < 0:
+        if self._prev[index] < 0:
             # At the clean end the sample is the estimate itself; no arithmetic, so bitwise.
             return StepOutput(x_t.copy_(x0) if in_place else x0.clone(), x0_pred)
         # c_xt x_t + c_x0 x0 as one scaled add (no full-size temporary for c_x0 x0); the same

@@ -1,13 +1,14 @@
 """Tensor-only entry points of a denoiser for ``torch.export``, ONNX and ``torch.compile``.
 
-A :class:`~diffreg_plugin.api.MatchingMatrixDenoiser` takes a :class:`MatchingCondition`, a frozen
-dataclass that export formats cannot carry. The modules here take plain tensors instead and build
-the condition inside, so the traced program is exactly the eager one:
+A :class:`~diffreg_plugin.denoiser.MatchingMatrixDenoiser` takes a :class:`MatchingCondition`, a
+frozen dataclass that export formats cannot carry. The modules here take plain tensors instead and
+build the condition inside, so the traced program is exactly the eager one:
 
 - :class:`DenoiseStep`: one denoise step, ``(x_t, t, feats0, feats1, mask0, mask1[, pos0, pos1,
   prior]) -> matrix (B, M, N)``, the same as ``head(x_t, t, cond).matrix``;
 - :class:`UnrolledSampler`: ``num_steps`` steps of the head's chain (eta = 0) with timesteps fixed
-  at construction, from given noise (and, for a warm start, a given initial matrix); the same as
+  at construction (the :class:`~diffreg_plugin.sampling.ReverseChain` that ``sample`` runs),
+  from given noise (and, for a warm start, a given initial matrix); the same as
   ``head.sample(cond, num_steps, generator=g)`` when the noise is drawn from ``g`` with
   :meth:`UnrolledSampler.noise_inputs`.
 
@@ -29,15 +30,14 @@ intrinsics) are not covered. ``eta > 0`` sampling (random steps) is not unrolled
 
 from __future__ import annotations
 
-import math
 from typing import Any, Mapping, Optional, Sequence, Union
 
 import torch
 from torch import Tensor, nn
 
-from diffreg_plugin.api import MatchingCondition, MatchingMatrixDenoiser
-from diffreg_plugin.diffusion import DDIMSampler, sample_noise
-from diffreg_plugin.geometry import mutual_max_mask
+from diffreg_plugin.condition import MatchingCondition
+from diffreg_plugin.denoiser import MatchingMatrixDenoiser
+from diffreg_plugin.sampling import ReverseChain
 
 __all__ = [
     "DenoiseStep",
@@ -127,14 +127,14 @@ class DenoiseStep(nn.Module):
 class UnrolledSampler(nn.Module):
     """``num_steps`` steps of ``head``'s reverse chain with fixed timesteps (eta = 0).
 
-    The timesteps and the update are those of ``head.sample(cond, num_steps, spacing=...,
-    start_t=..., x0_update=..., renoise=...)``; the loop is unrolled when traced. Without
-    ``warm_start`` sampling starts from ``noise`` at ``start_t`` (default T - 1). With
-    ``warm_start`` the forward also takes ``init`` (B, M, N), the host's matrix, noised to
-    ``start_t`` (default ``config.warm_start_t``) with ``noise``, as ``head.sample(cond,
-    num_steps, init=init)`` does. With ``renoise="fresh"`` every step but the last re-noises
-    its estimate with a slice of ``step_noise`` (R, B, M, N), R = :attr:`renoise_steps`:
-    an exported graph draws no random numbers, so the noise is an input
+    The chain is :class:`~diffreg_plugin.sampling.ReverseChain`, the one ``head.sample(cond,
+    num_steps, spacing=..., start_t=..., x0_update=..., renoise=...)`` runs; the loop is
+    unrolled when traced. Without ``warm_start`` sampling starts from ``noise`` at ``start_t``
+    (default T - 1). With ``warm_start`` the forward also takes ``init`` (B, M, N), the host's
+    matrix, noised to ``start_t`` (default ``config.warm_start_t``) with ``noise``, as
+    ``head.sample(cond, num_steps, init=init)`` does. With ``renoise="fresh"`` every step but
+    the last re-noises its estimate with a slice of ``step_noise`` (R, B, M, N), R =
+    :attr:`renoise_steps`: an exported graph draws no random numbers, so the noise is an input
     (:meth:`noise_inputs` draws what ``head.sample`` draws from a generator).
 
     Args:
@@ -161,36 +161,15 @@ class UnrolledSampler(nn.Module):
     ) -> None:
         super().__init__()
         self.head = _check_head(head)
-        cfg = head.config
         self.extras = dict(extras or {})
         self.warm_start = bool(warm_start)
-        self.hard = (cfg.x0_update if x0_update is None else x0_update) == "hard"
-        self.fresh = (cfg.renoise if renoise is None else renoise) == "fresh"
-        if self.warm_start and start_t is None:
-            start_t = cfg.warm_start_t
-        self._sampler = DDIMSampler(head.schedule)  # a plain attribute: no extra buffers
-        steps = self._sampler.set_timesteps(
-            num_steps, spacing=spacing or cfg.spacing, start_t=start_t
-        )
-        self.timesteps: tuple[int, ...] = tuple(int(s) for s in steps)
-        table = head.schedule.alphas_cumprod.detach().double()
-
-        def q_coefficients(step: int) -> tuple[float, float]:  # q_sample's, in float64
-            alpha = float(table[step])
-            return math.sqrt(alpha), math.sqrt(1.0 - alpha)
-
-        # Each step's update with Python constants (DDIMSampler.step reads a tensor of the
-        # previous timesteps, which export cannot): ddim (c_x0, c_xt) or fresh (c0, c1) of
-        # q_sample at the previous timestep; None at the clean end (the sample is the estimate)
-        self._coefficients = tuple(
-            None if int(prev) < 0
-            else q_coefficients(int(prev)) if self.fresh
-            else self._sampler.coefficients(i, 0.0)[:2]
-            for i, prev in enumerate(self._sampler.prev_timesteps)
+        # a plain attribute (no buffers): Python constants that the traced graph inlines
+        self.chain = ReverseChain(
+            head, num_steps, spacing=spacing, start_t=start_t, warm_start=self.warm_start,
+            x0_update=x0_update, renoise=renoise,
         )  # fmt: skip
-        self.renoise_steps = sum(c is not None for c in self._coefficients) if self.fresh else 0
-        # the warm start's q_sample coefficients
-        self._c_init, self._c_noise = q_coefficients(self.timesteps[0])
+        self.timesteps: tuple[int, ...] = self.chain.timesteps
+        self.renoise_steps: int = self.chain.renoise_steps
 
     def initial_noise(
         self,
@@ -201,11 +180,7 @@ class UnrolledSampler(nn.Module):
         dtype: Optional[torch.dtype] = None,
     ) -> Tensor:
         """The noise ``head.sample`` draws first with ``generator``: (B, M, N)."""
-        cfg = self.head.config
-        return sample_noise(
-            tuple(shape), cfg.noise, generator=generator, device=device, dtype=dtype,
-            rigid_eta=cfg.rigid_eta,
-        )  # fmt: skip
+        return self.chain.draw(shape, generator=generator, device=device, dtype=dtype)
 
     def noise_inputs(
         self,
@@ -260,33 +235,7 @@ class UnrolledSampler(nn.Module):
         cond = MatchingCondition(
             feats0, feats1, mask0, mask1, pos0=pos0, pos1=pos1, prior=prior, extras=self.extras
         )
-        threshold = self.head.config.x0_threshold
-        B = noise.shape[0]
-        x = noise.to(cond.dtype)
-        if init is not None:
-            x0 = init.to(cond.dtype)
-            if self.hard:
-                x0 = mutual_max_mask(x0, cond.mask0, cond.mask1, threshold).to(cond.dtype)
-            x0 = x0.masked_fill(~cond.pair_mask, 0.0)
-            x = self._c_noise * x + self._c_init * x0  # q_sample(init, start_t, noise=noise)
-        estimate = x
-        renoised = 0
-        for index, step in enumerate(self.timesteps):
-            t = torch.full((B,), step, dtype=torch.int64, device=noise.device)
-            estimate = self.head(x, t, cond).matrix
-            coefficients = self._coefficients[index]
-            if coefficients is None:  # the clean end: the sample is the estimate
-                continue
-            x0 = estimate.to(x.dtype)
-            if self.hard:
-                x0 = mutual_max_mask(x0, cond.mask0, cond.mask1, threshold).to(x.dtype)
-            if self.fresh:
-                c0, c1 = coefficients  # as q_sample(x0, prev, noise=step_noise[renoised])
-                x = step_noise[renoised].to(x.dtype) * c1 + c0 * x0
-                renoised += 1
-            else:
-                c_x0, c_xt = coefficients
-                x = torch.add(x * c_xt, x0, alpha=c_x0)  # as DDIMSampler
+        estimate, _ = self.chain.run(self.head, cond, init=init, noise=noise, step_noise=step_noise)
         return estimate
 
 

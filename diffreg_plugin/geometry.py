@@ -446,7 +446,6 @@ def ransac_procrustes(
     fitness_points: int = 256,
     coarse_points: int = 64,
     finalists: int = 50,
-    refit: bool = False,
     weights: Optional[tuple[Tensor, Tensor]] = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """A rigid pose from putative correspondences: RANSAC over 3-point Procrustes hypotheses.
@@ -461,9 +460,9 @@ def ransac_procrustes(
     :func:`pose_fitness` at ``fitness_radius`` wins, returned as drawn. Coarse matches that
     miss their true partner by a neighbour or two often agree on a slightly wrong pose, which
     then gathers more inliers than the true one; the clouds themselves tell the two apart.
-    Refitting the candidates on their inliers first (``refit``) pulls a right hypothesis
-    towards that wrong consensus: measured on the rigid benchmark it loses 0.13 RR on
-    3DMatch-like pairs. To stay cheap the check runs twice: every candidate on
+    The candidates are checked as drawn: refitting them on their inliers first pulls a right
+    hypothesis towards that wrong consensus (measured on the rigid benchmark: 0.13 RR lost on
+    3DMatch-like pairs). To stay cheap the check runs twice: every candidate on
     ``coarse_points`` source points, then the ``finalists`` best on ``fitness_points``. With
     ``weights`` (the views' predicted matchability) the check is :func:`pose_fitness`'s
     weighted score: contact in regions predicted not to overlap counts against a pose.
@@ -473,7 +472,7 @@ def ransac_procrustes(
         tgt: (K, 3) target points.
         iterations: number of hypotheses (>= 1).
         tau: inlier distance, unit of the points.
-        refine: refits on the inliers.
+        refine: refits of the winner on its inliers (without the fitness check).
         generator: random generator of the triplets (CPU).
         clouds: optional (source cloud (P, 3), target cloud (Q, 3)), the full views in the
             frame and unit of ``src`` / ``tgt``.
@@ -484,8 +483,6 @@ def ransac_procrustes(
         coarse_points: source-cloud points of the first pass (0 = no first pass: every
             candidate gets the final check).
         finalists: candidates that the first pass sends to the final check (>= 1).
-        refit: refit each candidate on its inliers (``refine`` rounds) before the check, and
-            return the refitted pose.
         weights: optional (source weights (P,), target weights (Q,)) of ``clouds`` for the
             check (:func:`view_matchability`); needs ``clouds``.
 
@@ -502,8 +499,6 @@ def ransac_procrustes(
     fitness_points = check_int("fitness_points", fitness_points)
     coarse_points = check_int("coarse_points", coarse_points, low=0)
     finalists = check_int("finalists", finalists)
-    if not isinstance(refit, bool):
-        raise ValueError(f"refit: expected a bool, got {refit!r}")
     tau = check_positive("tau", tau)
     fitness_radius = check_positive("fitness_radius", fitness_radius)
     if clouds is not None:
@@ -534,7 +529,7 @@ def ransac_procrustes(
     shortlist = order[: candidates if checked else 1]
     shortlist = shortlist[count[shortlist] >= 3]
     R, t, inliers = fit.R[shortlist], fit.t[shortlist], close[shortlist]
-    if refit or not checked:
+    if not checked:
         R, t, inliers = _refit_on_inliers(src, tgt, R, t, inliers, tau, refine)
     best = 0
     if checked and len(shortlist) > 1:

@@ -4,11 +4,14 @@
 scorer rates highest. A scorer is registered in ``SCORERS`` (entry-point group
 ``diffreg_plugin.scorers``) and called as::
 
-    scorer(matrix, cond, *, threshold, **options) -> (B,) float
+    scorer(matrix, cond, *, threshold, **options) -> scores (B,) or (scores, extras)
 
 with ``matrix (B, M, N)`` one estimate per item (the chains are items of a repeated
 condition), ``threshold`` the head's hard-match threshold, and ``options`` the head's
-``scorer_options``. Higher is better. Every scorer reads the hard matches (mutual maxima above
+``scorer_options``. Higher is better. ``extras`` (optional) is a dict of per-chain tensors
+(B, ...) of what the scorer computed to judge a chain; ``sample`` returns the chosen chain's
+entries in ``SampleOutput.extras`` (:func:`~diffreg_plugin.sampling.split_scores` reads either
+form). Every scorer reads the hard matches (mutual maxima above
 ``threshold``, :func:`~diffreg_plugin.geometry.mutual_max_mask`) so that a chain is judged by
 what its read-out would return.
 
@@ -17,15 +20,13 @@ what its read-out would return.
   batched RANSAC over 3-match hypotheses); needs ``cond.pos0``/``pos1`` (B, L, 3).
 - ``rigid_fitness``: the fitness of each chain's RANSAC pose on the full views (the share of
   source points it lays within ``fitness_radius`` of the target view); needs the positions and
-  ``cond.extras["clouds"]``, one (source cloud, target cloud) pair per item of the condition
-  before it was repeated for the K chains (the Lepard adapter fills it from Lepard's
-  ``src_pcd_list`` / ``tgt_pcd_list``).
+  the views ``cond.views`` (the Lepard adapter fills them from Lepard's ``src_pcd_list`` /
+  ``tgt_pcd_list``). Its extras are the pose it judged and that pose's inlier matches.
 - ``isometry``: hard matches whose distances to their ``k`` nearest matched neighbours are
   kept within ``radius`` by the match (locally rigid, non-rigid motions); needs positions.
 - ``flow_fitness``: how closely each chain's flow (blended from its hard matches, the
   non-rigid read-out's :func:`~diffreg_plugin.geometry.interpolate_flow`) lays the source
-  view onto the target view; needs the positions and ``cond.extras["clouds"]`` as
-  ``rigid_fitness`` does.
+  view onto the target view; needs the positions and ``cond.views``.
 """
 
 from __future__ import annotations
@@ -33,8 +34,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from diffreg_plugin._checks import check_int, check_positive, check_tensor
-from diffreg_plugin.api import MatchingCondition
+from diffreg_plugin._checks import check_int, check_positive
+from diffreg_plugin.condition import MatchingCondition
 from diffreg_plugin.geometry import (
     _even_subset,
     extract_matches,
@@ -70,38 +71,24 @@ def _hard_partners(matrix: Tensor, cond: MatchingCondition, threshold: float, na
 
 
 def _item_views(cond: MatchingCondition, items: int, name: str) -> list:
-    """The (source cloud, target cloud) of each of ``items`` scored items, on the CPU.
+    """The (source cloud, target cloud) of each of the ``items`` scored items, on the CPU."""
+    if cond.views is None:
+        raise ValueError(
+            f"scorer {name!r} needs cond.views: Views(source, target), one (P_b, 3) cloud per "
+            "item on each side (MatchingCondition(..., views=Views(...)))"
+        )
+    if cond.batch_size != items:
+        raise ValueError(
+            f"scorer {name!r}: cond.views holds {cond.batch_size} items, the matrix {items}"
+        )
+    cpu: dict = {}  # the chains of one item share its views: one copy each
 
-    ``cond.extras["clouds"]`` holds one pair per item of the condition before it was
-    repeated for the chains: with B items and C pairs, item b uses pair ``b // (B / C)``.
-    """
-    clouds = cond.extras.get("clouds")
-    if not isinstance(clouds, (tuple, list)) or not clouds:
-        raise ValueError(
-            f"scorer {name!r} needs cond.extras['clouds']: one (source cloud (P, 3), "
-            "target cloud (Q, 3)) pair per item"
-        )
-    if items % len(clouds):
-        raise ValueError(
-            f"cond.extras['clouds']: {len(clouds)} pairs do not divide the {items} items scored"
-        )
-    for c, pair in enumerate(clouds):
-        if not isinstance(pair, (tuple, list)) or len(pair) != 2:
-            raise ValueError(
-                f"cond.extras['clouds'][{c}]: expected a (source cloud, target cloud) pair, "
-                f"got {type(pair).__name__}"
-            )
-    views = [
-        tuple(
-            check_tensor(f"cond.extras['clouds'][{c}][{side}]", view, (None, 3), floating=True)
-            .detach()
-            .cpu()
-            for side, view in enumerate(pair)
-        )
-        for c, pair in enumerate(clouds)
-    ]
-    chains = items // len(clouds)
-    return [views[b // chains] for b in range(items)]
+    def on_cpu(view: Tensor) -> Tensor:
+        if id(view) not in cpu:
+            cpu[id(view)] = view.detach().cpu()
+        return cpu[id(view)]
+
+    return [(on_cpu(src), on_cpu(tgt)) for src, tgt in zip(*cond.views)]
 
 
 @SCORERS.register("confidence")
@@ -162,31 +149,32 @@ def rigid_fitness_score(
     fitness_radius: float = 0.02,
     hypotheses: int = 1000,
     candidates: int = 1000,
-    refit: bool = False,
     matchability: bool = True,
     seed: int = 0,
-) -> Tensor:
-    """The fitness on the full views of each item's rigid pose, (B,) float64 in [-1, 1].
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """The fitness on the full views of each item's rigid pose, and that pose.
 
     Each item's matches (:func:`~diffreg_plugin.geometry.extract_matches`, mutual maxima above
     ``threshold``, in its order) go through :func:`~diffreg_plugin.geometry.ransac_procrustes`
     with the views (``hypotheses`` triplets, inlier distance ``radius``, ``candidates``
-    re-scored at ``fitness_radius``, refitted first with ``refit``; the triplets from a
-    private generator seeded with ``seed``); the item scores the
-    :func:`~diffreg_plugin.geometry.pose_fitness` of the pose it returns, 0 when no pose is
-    found. So a chain is judged by the pose its read-out gives: inlier counts favour chains
-    whose near-miss matches agree on a slightly wrong pose. With ``matchability`` the check is
-    weighted by each view point's predicted matchability, read off the item's own matrix
-    (:func:`~diffreg_plugin.geometry.view_matchability`): contact between regions the matrix
-    leaves unmatched counts against a pose (scores in [-1, 1]; without it shares in [0, 1]).
-    Solving the same read-out with the same arguments and a generator seeded with ``seed``
-    returns the pose that was scored.
+    re-scored at ``fitness_radius``; the triplets from a private generator seeded with
+    ``seed``); the item scores the :func:`~diffreg_plugin.geometry.pose_fitness` of the pose it
+    returns, 0 when no pose is found. So a chain is judged by the pose its read-out gives:
+    inlier counts favour chains whose near-miss matches agree on a slightly wrong pose. With
+    ``matchability`` the check is weighted by each view point's predicted matchability, read
+    off the item's own matrix (:func:`~diffreg_plugin.geometry.view_matchability`): contact
+    between regions the matrix leaves unmatched counts against a pose (scores in [-1, 1];
+    without it shares in [0, 1]).
 
-    ``cond.extras["clouds"]`` holds one (source cloud (P, 3), target cloud (Q, 3)) pair per
-    item of the condition before it was repeated for the chains: with B items and C clouds,
-    item b uses clouds ``b // (B / C)``. The clouds are in the frame and units of
-    ``cond.pos0`` / ``pos1``. Runs on the CPU (one RANSAC per item). Without the views use
-    ``rigid_inliers``.
+    The views are ``cond.views``, in the frame and units of ``cond.pos0`` / ``pos1``. Runs on
+    the CPU (one RANSAC per item). Without the views use ``rigid_inliers``.
+
+    Returns:
+        (scores (B,) float64, extras) with the pose that was judged, so that no caller solves
+        the chain again: ``R`` (B, 3, 3) and ``t`` (B, 3) float64 (``tgt ~= src @ R.T + t``;
+        without a pose, i.e. no inlier, RANSAC's identity and centroid shift) and ``inliers``
+        (B, M, N) bool, the hard matches within ``radius`` under that pose. On the matrix's
+        device.
     """
     radius = check_positive("radius", radius)
     if not isinstance(matchability, bool):
@@ -194,8 +182,12 @@ def rigid_fitness_score(
     item_views = _item_views(cond, matrix.shape[0], "rigid_fitness")
     if cond.pos0 is None or cond.pos1 is None:
         raise ValueError("scorer 'rigid_fitness' needs cond.pos0 and cond.pos1 (B, L, 3)")
+    B, M, N = matrix.shape
     found = extract_matches(matrix.detach(), cond.mask0, cond.mask1, threshold=threshold)
-    scores = torch.zeros(matrix.shape[0], dtype=torch.float64)
+    scores = torch.zeros(B, dtype=torch.float64)
+    R_all = torch.zeros(B, 3, 3, dtype=torch.float64)
+    t_all = torch.zeros(B, 3, dtype=torch.float64)
+    inlier_matches = torch.zeros(B, M, N, dtype=torch.bool)
     for b, views in enumerate(item_views):
         i, j = found.i[found.b == b], found.j[found.b == b]
         x, y = (p.detach().cpu().float() for p in (cond.pos0[b, i], cond.pos1[b, j]))
@@ -207,11 +199,15 @@ def rigid_fitness_score(
         R, t, inliers = ransac_procrustes(
             x, y, iterations=hypotheses, tau=radius, clouds=views, candidates=candidates,
             generator=torch.Generator().manual_seed(int(seed)), fitness_radius=fitness_radius,
-            refit=refit, weights=weights,
+            weights=weights,
         )  # fmt: skip
+        R_all[b], t_all[b] = R, t
+        inlier_matches[b, i.cpu()[inliers], j.cpu()[inliers]] = True
         if bool(inliers.any()):
             scores[b] = pose_fitness(*views, R[None], t[None], fitness_radius, weights)[0]
-    return scores.to(matrix.device)
+    device = matrix.device
+    extras = {"R": R_all.to(device), "t": t_all.to(device), "inliers": inlier_matches.to(device)}
+    return scores.to(device), extras
 
 
 @SCORERS.register("isometry")
@@ -273,7 +269,7 @@ def flow_fitness_score(
     superpoints (``cond.pos0``) nearest to superpoint i, so that each row can be taken from
     the chain whose flow fits best around it; invalid rows score 0.
 
-    ``cond.extras["clouds"]`` as for :func:`rigid_fitness_score`; ``radius`` in the units of
+    The views are ``cond.views``, as for :func:`rigid_fitness_score`; ``radius`` in the units of
     the clouds. Runs on the CPU, in chunks of about 4 M distances.
     """
     radius = check_positive("radius", radius)

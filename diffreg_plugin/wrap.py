@@ -29,8 +29,9 @@ import torch
 from torch import Tensor, nn
 
 from diffreg_plugin.adapter import Adapter, TapData, resolve_submodule
-from diffreg_plugin.api import MatchingCondition, SampleOutput
+from diffreg_plugin.condition import MatchingCondition
 from diffreg_plugin.registry import ADAPTERS
+from diffreg_plugin.sampling import SampleOutput
 
 __all__ = [
     "EVAL_MODES",

@@ -59,7 +59,8 @@ import torch
 from torch import Tensor, nn
 
 from diffreg_plugin._checks import check_int, check_positive, check_tensor, is_tracing
-from diffreg_plugin.api import MatchingCondition, Tokens
+from diffreg_plugin.condition import MatchingCondition
+from diffreg_plugin.denoiser import Tokens
 from diffreg_plugin.embeddings import fourier_features
 from diffreg_plugin.geometry import apply_transform, weighted_procrustes
 from diffreg_plugin.heads.generic import GenericConfig, GenericDenoiser

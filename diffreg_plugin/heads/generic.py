@@ -9,8 +9,9 @@ from typing import Any, ClassVar, Mapping, Optional
 import torch
 from torch import Tensor, nn
 
-from diffreg_plugin.api import DenoiserConfig, MatchingCondition, MatchingMatrixDenoiser, Tokens
-from diffreg_plugin.attention import InterleavedTransformer, TimestepEmbedding
+from diffreg_plugin.attention import InterleavedTransformer
+from diffreg_plugin.condition import MatchingCondition
+from diffreg_plugin.denoiser import DenoiserConfig, MatchingMatrixDenoiser, Tokens
 from diffreg_plugin.embeddings import build_embedding, fourier_features
 from diffreg_plugin.registry import DENOISERS, EMBEDDINGS
 
@@ -121,7 +122,7 @@ class GenericDenoiser(MatchingMatrixDenoiser):
 
     embed: LayerNorm + Linear of each side's features, plus the registered match-to-warp
     embedding of the projected noisy matrix (``soft_warp`` by default; it may add positional
-    codes that every attention layer applies to q and k), plus an optional timestep embedding.
+    codes that every attention layer applies to q and k).
     transformer: ``n_layers`` alternating self/cross layers. logits: ``<W0 f0, W1 f1> / sqrt(d)``
     with bias-free projections (a bias only adds row/column constants, which the projections
     cancel), plus ``w_t * log(prior)`` with ``prior_skip``. project: the configured projection
@@ -141,7 +142,6 @@ class GenericDenoiser(MatchingMatrixDenoiser):
         self.warp = build_embedding(
             cfg.embedding, d, cfg.embedding_options, self.embedding_defaults()
         )
-        self.time = TimestepEmbedding(d) if cfg.timestep_embedding else None
         self.attention = InterleavedTransformer(d, cfg.n_heads, cfg.n_layers)
         self.out0 = nn.Linear(d, d, bias=False)
         self.out1 = nn.Linear(d, d, bias=False)
@@ -183,11 +183,8 @@ class GenericDenoiser(MatchingMatrixDenoiser):
             check(cond)
 
     def embed(self, p_t: Tensor, t: Tensor, cond: MatchingCondition) -> Tokens:
-        """Feature tokens plus the warp embedding of ``p_t`` (B, M, N) (and of ``t`` (B,))."""
+        """Feature tokens plus the warp embedding of ``p_t`` (B, M, N); ``t`` (B,) is unused."""
         tokens = Tokens(self.input0(cond.feats0), self.input1(cond.feats1))
-        if self.time is not None:
-            emb = self.time(t)[:, None]
-            tokens = Tokens(tokens.tok0 + emb, tokens.tok1 + emb)
         return self.warp(p_t, cond, tokens)
 
     def transformer(self, tokens: Tokens, cond: MatchingCondition) -> Tokens:

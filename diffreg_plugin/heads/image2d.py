@@ -44,8 +44,8 @@ from torch import Tensor, nn
 
 from diffreg_plugin._checks import check_tensor, is_tracing
 from diffreg_plugin.aggregated_attention import AggregatedAttentionLayer, AggregatedTransformer
-from diffreg_plugin.api import DenoiserConfig, MatchingCondition, MatchingMatrixDenoiser, Tokens
-from diffreg_plugin.attention import TimestepEmbedding
+from diffreg_plugin.condition import MatchingCondition
+from diffreg_plugin.denoiser import DenoiserConfig, MatchingMatrixDenoiser, Tokens
 from diffreg_plugin.embeddings import build_embedding, fourier_features
 from diffreg_plugin.registry import DENOISERS, EMBEDDINGS, PROJECTIONS
 
@@ -529,7 +529,7 @@ class Image2DConfig(DenoiserConfig):
     fight). "softmax" is the paper's literal choice and stays available.
 
     Defaults otherwise: d_model 64, 4 layers (self, cross, self, cross), 4 heads (head width 16,
-    divisible by 4 for the 2D RoPE), Gaussian noise, no timestep embedding.
+    divisible by 4 for the 2D RoPE), Gaussian noise.
     """
 
     d_model: int = 64
@@ -601,7 +601,6 @@ class Image2DDenoiser(MatchingMatrixDenoiser):
         self.warp = build_embedding(
             cfg.embedding, d, cfg.embedding_options, {k: getattr(cfg, k) for k in head_wide}
         )
-        self.time = TimestepEmbedding(d) if cfg.timestep_embedding else None
         self.attention = AggregatedTransformer(
             d, cfg.n_heads, cfg.n_layers, agg_size=cfg.agg_size, rope_base=cfg.rope_base
         )
@@ -695,13 +694,10 @@ class Image2DDenoiser(MatchingMatrixDenoiser):
 
     # ----- the three stages -------------------------------------------------------------------
     def embed(self, p_t: Tensor, t: Tensor, cond: MatchingCondition) -> Tokens:
-        """Feature tokens plus the grid warp of ``p_t`` (B, M, N) (and of ``t`` (B,) if enabled)."""
+        """Feature tokens plus the grid warp of ``p_t`` (B, M, N); ``t`` (B,) is unused."""
         cached = cond.extras.get(_TOKENS)
         use_cache = cached is not None and not torch.is_grad_enabled()
         tokens = cached if use_cache else self._feature_tokens(cond)
-        if self.time is not None:
-            emb = self.time(t)[:, None].to(tokens.tok0.dtype)
-            tokens = Tokens(tokens.tok0 + emb, tokens.tok1 + emb)
         return self.warp(p_t, cond, tokens)
 
     def transformer(self, tokens: Tokens, cond: MatchingCondition) -> Tokens:

@@ -42,8 +42,9 @@ import torch
 from torch import Tensor, nn
 
 from diffreg_plugin._numerics import compute_dtype
-from diffreg_plugin.api import MatchingCondition, Tokens
 from diffreg_plugin.attention import apply_rotary
+from diffreg_plugin.condition import MatchingCondition
+from diffreg_plugin.denoiser import Tokens
 from diffreg_plugin.geometry import apply_transform, weighted_procrustes
 from diffreg_plugin.heads.generic import GenericConfig, GenericDenoiser
 from diffreg_plugin.positional import rotary_3d

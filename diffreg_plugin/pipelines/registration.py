@@ -2,9 +2,11 @@
 
 :func:`register_clouds` runs a Lepard-style reference host with its Diff-Reg head (the shipped
 weights, :mod:`diffreg_plugin.hosts.zoo`, or a checkpoint) on two clouds; the head's mutual
-matches feed RANSAC + ICP (rigid) or an inverse-distance flow (non-rigid). The read-out pieces
-(:func:`read_matches`, :func:`pose_check`, :func:`chain_scorer`, :func:`solver_generator`) are
-the ones the 3D benchmark scores its rows with, so a benchmark row and ``register`` agree.
+matches feed RANSAC + ICP (rigid) or an inverse-distance flow (non-rigid); with several chains
+the rigid pose is the one the best-of-K scorer judged, read off the sample (:func:`judged_pose`).
+The read-out pieces (:func:`read_matches`, :func:`pose_check`, :func:`chain_scorer`,
+:func:`judged_pose`) are the ones the 3D benchmark scores its rows with, so a benchmark row and
+``register`` agree.
 """
 
 from __future__ import annotations
@@ -33,7 +35,8 @@ from diffreg_plugin.hosts.lepard import make_lepard_batch
 from diffreg_plugin.hosts.zoo import load_pretrained, weights_path
 from diffreg_plugin.hypotheses import flow_fitness_score, rigid_fitness_score
 from diffreg_plugin.io.pointclouds import normalize_unit_diameter
-from diffreg_plugin.wrap import unwrap, wrap
+from diffreg_plugin.sampling import SampleOutput
+from diffreg_plugin.wrap import get_state, unwrap, wrap
 
 __all__ = [
     "DEFAULT_SAMPLES",
@@ -41,12 +44,12 @@ __all__ = [
     "TASKS",
     "RegistrationConfig",
     "chain_scorer",
+    "judged_pose",
     "load_pipeline",
     "pose_check",
     "pose_overlap",
     "read_matches",
     "register_clouds",
-    "solver_generator",
 ]
 
 #: The registration tasks, each with its shipped weights.
@@ -91,7 +94,7 @@ class RegistrationConfig(Config):
 
     BOUNDS: ClassVar[Mapping[str, tuple]] = {
         "points": (4, None), "superpoints": (4, None), "steps": (1, None),
-        "warm_start_t": (0, 999), "warm_steps": (1, None), "threshold": (0, 1),
+        "warm_start_t": (0, 999), "warm_steps": (1, None),
         "ransac_iterations": (1, None), "fitness_candidates": (1, None),
     }  # fmt: skip
 
@@ -108,6 +111,8 @@ class RegistrationConfig(Config):
             raise ValueError(
                 f"nonrigid_combine: expected 'best' or 'rows', got {self.nonrigid_combine!r}"
             )
+        if not 0.0 <= self.threshold < 1.0:
+            raise ValueError(f"threshold: expected a number in [0, 1), got {self.threshold!r}")
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> RegistrationConfig:
@@ -287,6 +292,7 @@ def register_clouds(
     try:
         with torch.no_grad():
             out = host.eval()(data)
+        sample = get_state(host).last_sample
     finally:
         unwrap(host)
     conf = out["conf_matrix_pred"]
@@ -296,11 +302,16 @@ def register_clouds(
     b = tgt_c.double().numpy() * scale + c_tgt
     result: Dict[str, Any] = {"src_corr": a, "tgt_corr": b, "score": score, "note": note}
     if not nonrigid:
-        # the best-of-K scorer's generator, views and weights: the pose it scored comes back
-        R, t, inlier = ransac_procrustes(
-            src_c, tgt_c, iterations=cfg.ransac_iterations, tau=cfg.ransac_tau,
-            generator=solver_generator(seed), **pose_check(cfg, out),
-        )  # fmt: skip
+        # best of K: the pose the scorer judged; one chain (or a scorer without a pose): solved
+        judged = judged_pose(sample, src_c, tgt_c, index, tau=cfg.ransac_tau,
+                             same_matches=cfg.threshold == head.config.x0_threshold)  # fmt: skip
+        if judged is not None:
+            R, t, inlier = judged
+        else:
+            R, t, inlier = ransac_procrustes(
+                src_c, tgt_c, iterations=cfg.ransac_iterations, tau=cfg.ransac_tau,
+                generator=torch.Generator().manual_seed(int(seed)), **pose_check(cfg, out),
+            )  # fmt: skip
         valid = int(inlier.sum()) >= 3
         if valid and refine:
             # ICP on the (subsampled) clouds: the matches are between coarse superpoints
@@ -393,9 +404,9 @@ def pose_check(cfg: RegistrationConfig, data: dict, head_estimate: bool = True) 
 
     ``data``: the host's output for one pair (its views ``src_pcd_list`` / ``tgt_pcd_list``,
     superpoints, masks and ``conf_matrix_pred``). The views and matchability weights are those
-    the best-of-K scorer of :func:`chain_scorer` reads from the same matrix, so that with
-    :func:`solver_generator` the solve returns the pose it scored. ``head_estimate``: the
-    matrix is a head's estimate. The weights need a matrix whose row and column masses say which
+    the best-of-K scorer of :func:`chain_scorer` reads from the same matrix, so a one-chain
+    row's pose is checked as a best-of-K chain is judged. ``head_estimate``: the matrix is a
+    head's estimate. The weights need a matrix whose row and column masses say which
     superpoints match (the heads' Sinkhorn estimates); the host's dual-softmax confidences do
     not (measured: host-alone RR 0.00 with the weights, 0.6 without), so host rows
     (``head_estimate`` False) get the plain check.
@@ -416,17 +427,17 @@ def pose_check(cfg: RegistrationConfig, data: dict, head_estimate: bool = True) 
 
 
 def chain_scorer(task: str, cfg: RegistrationConfig, seed: int = 0) -> Dict[str, Any]:
-    """The best-of-K rows' scorer keywords, the views read from ``cond.extras["clouds"]``.
+    """The best-of-K rows' scorer keywords; the scorers read the views from ``cond.views``.
 
     Rigid with the fitness check: the chain whose pose (the read-out's own solver) fits the
     views best (:func:`rigid_fitness_score`), its triplets drawn from a generator seeded with
-    ``seed``. Solve the picked chain's read-out with that same generator seed
-    (:func:`solver_generator`): a fresh draw would judge other triplets and lose the pose that
-    won (measured: best of 8 0.81 instead of 0.91 RR on 3DMatch-like pairs). Non-rigid: by how
-    closely the flow lays the source view on the target view (:func:`flow_fitness_score`),
-    each superpoint's row from the chain that fits best around it (``nonrigid_combine="rows"``)
-    or one chain per pair. ``fitness_candidates`` 1 / ``flow_fitness_radius`` 0: the head's
-    configured scorer.
+    ``seed``; the pose it judged comes back with the sample (:func:`judged_pose`), so the
+    picked chain is not solved again (a fresh draw would judge other triplets and lose the
+    pose that won: measured best of 8 0.81 instead of 0.91 RR on 3DMatch-like pairs).
+    Non-rigid: by how closely the flow lays the source view on the target view
+    (:func:`flow_fitness_score`), each superpoint's row from the chain that fits best around it
+    (``nonrigid_combine="rows"``) or one chain per pair. ``fitness_candidates`` 1 /
+    ``flow_fitness_radius`` 0: the head's configured scorer.
     """
     if task == "nonrigid3d" and cfg.flow_fitness_radius > 0:
         scorer = functools.partial(flow_fitness_score, radius=cfg.flow_fitness_radius)
@@ -441,8 +452,38 @@ def chain_scorer(task: str, cfg: RegistrationConfig, seed: int = 0) -> Dict[str,
     return {"scorer": scorer}
 
 
-def solver_generator(seed: int) -> torch.Generator:
-    """The generator of the rigid pose solver's triplets: the one the best-of-K scorer of
-    :func:`chain_scorer` draws from, so the pose solved from the picked chain is the pose the
-    scorer judged."""
-    return torch.Generator().manual_seed(int(seed))
+def judged_pose(
+    sample: Optional[SampleOutput],
+    src: Tensor,
+    tgt: Tensor,
+    index: Tensor,
+    *,
+    tau: float,
+    same_matches: bool = True,
+) -> Optional[Tuple[Tensor, Tensor, Tensor]]:
+    """The rigid pose a best-of-K scorer judged for a one-pair sample, with its inliers among
+    the read-out's correspondences; None when the sample carries no pose (one chain, or a
+    scorer without one, such as ``rigid_inliers``): solve the read-out then.
+
+    Args:
+        sample: the head's sample of the pair (``get_state(host).last_sample``), or None.
+        src: (K, 3) source points of the read-out's correspondences. tgt: (K, 3) their targets.
+        index: (K, 2) their (row, column) in the sample's matrix (:func:`read_matches`).
+        tau: the inlier distance (``cfg.ransac_tau``), for ``same_matches`` False.
+        same_matches: the read-out's matches are the scorer's (the same matrix and threshold
+            as the head's ``x0_threshold``): the inliers are read off the scorer's inlier
+            matches, exactly as its RANSAC counted them; else they are the correspondences
+            within ``tau`` of the pose (none when the scorer found no pose).
+
+    Returns:
+        (R (3, 3), t (3,) float64, inlier (K,) bool) on the CPU, ``tgt ~= src @ R.T + t``; or
+        None.
+    """
+    extras = sample.extras if sample is not None else None
+    if not extras or not {"R", "t", "inliers"} <= set(extras):
+        return None
+    R, t, matches = (extras[key][0].cpu() for key in ("R", "t", "inliers"))
+    if same_matches or not bool(matches.any()):
+        return R, t, matches[index[:, 0], index[:, 1]]
+    moved = src.double() @ R.T + t
+    return R, t, (moved - tgt.double()).norm(dim=-1) < tau

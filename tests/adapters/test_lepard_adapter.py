@@ -560,11 +560,16 @@ def test_adapter_passes_the_views_to_the_rigid_fitness_scorer():
          sample_kwargs={"num_samples": 3, "scorer": scorer})  # fmt: skip
     with torch.no_grad():
         host.eval()(dict(data))
-    clouds = seen[0].extras["clouds"]
-    assert len(clouds) == 2 and seen[0].batch_size == 6  # 2 items x 3 chains, views shared
-    assert all(c[0] is s and c[1] is t for c, s, t in zip(clouds, srcs, tgts))
-    scores = get_state(host).last_sample.scores
+    views = seen[0].views
+    assert seen[0].batch_size == 6 and [len(side) for side in views] == [6, 6]  # 2 items x 3
+    for b in range(6):  # each item's chains share its views
+        assert views[0][b] is srcs[b // 3] and views[1][b] is tgts[b // 3]
+    assert "clouds" not in seen[0].extras
+    sample = get_state(host).last_sample
+    scores = sample.scores
     assert scores.shape == (2, 3) and bool(((scores >= 0) & (scores <= 1)).all())
+    # the pose each item's chosen chain was judged by comes back with the sample
+    assert sample.extras["R"].shape == (2, 3, 3) and sample.extras["inliers"].shape == (2, 24, 24)
 
 
 def test_reference_host_smoke_training_reduces_loss():

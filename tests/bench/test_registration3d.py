@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from diffreg_plugin import cli, geometry
-from diffreg_plugin.api import MatchingCondition
+from diffreg_plugin.api import MatchingCondition, SampleOutput, Views
 from diffreg_plugin.apps.register import write_registration
 from diffreg_plugin.bench.data import pairs3d as data3d
 from diffreg_plugin.bench.runners import registration3d as r3d
@@ -122,10 +122,8 @@ def test_cli_passes_budget_options(monkeypatch):
     assert seen["iterations"] == 7 and seen["test_pairs"] == 12 and seen["seeds"] == [3, 4]
     with pytest.raises(SystemExit):
         cli.build_parser().parse_args(["bench", "rigid3d", "--test-pairs", "0"])
-    args = cli.build_parser().parse_args(["bench", "rigid3d", "--head-wrong-matches", "0.5"])
-    assert r3d.main(args) == 0 and seen["head_wrong_matches"] == 0.5
-    with pytest.raises(SystemExit):
-        cli.build_parser().parse_args(["bench", "rigid3d", "--head-wrong-matches", "1.5"])
+    with pytest.raises(SystemExit):  # a switched-off experiment, removed
+        cli.build_parser().parse_args(["bench", "rigid3d", "--head-wrong-matches", "0.5"])
     args = cli.build_parser().parse_args(["bench", "rigid3d", "--fitness-candidates", "1"])
     assert r3d.main(args) == 0 and seen["fitness_candidates"] == 1
     assert "fitness_matchability" not in seen
@@ -166,10 +164,10 @@ def test_chain_scorer_reads_the_views():
 
 
 @pytest.mark.parametrize("matchability", [True, False])
-def test_best_of_k_solves_the_picked_chain_into_the_pose_its_scorer_judged(matchability):
-    """The bench and ``register`` solve the picked chain with the scorer's generator, match
-    order, views and weights: the pose that comes back has exactly the fitness the scorer
-    gave the chain. A fresh draw judges other triplets of the same noisy matches."""
+def test_best_of_k_returns_the_pose_its_scorer_judged(matchability):
+    """The best-of-K scorer hands back the pose it judged, and the bench and ``register`` take
+    it as it is (:func:`judged_pose`): its fitness on the views is the chain's score, its
+    inliers are the read-out's correspondences within tau; another seed judges another pose."""
     g = torch.Generator().manual_seed(2)
     cloud = torch.rand(300, 3, generator=g)
     R, t = _rotation(25.0).float(), torch.tensor([0.2, -0.1, 0.1])
@@ -185,26 +183,31 @@ def test_best_of_k_solves_the_picked_chain_into_the_pose_its_scorer_judged(match
             "src_pcd_list": [views[0]], "tgt_pcd_list": [views[1]],
             "conf_matrix_pred": matrix}  # fmt: skip
     cond = MatchingCondition(torch.zeros(1, 30, 4), torch.zeros(1, 30, 4), pos0=pos0[None],
-                             pos1=pos1[None], extras={"clouds": (views,)})  # fmt: skip
+                             pos1=pos1[None], views=Views((views[0],), (views[1],)))  # fmt: skip
     cfg = r3d.make_config(fitness_matchability=matchability)
-    src_c, tgt_c, _ = r3d.read_matches(matrix, data, cfg.threshold)
+    src_c, tgt_c, index = r3d.read_matches(matrix, data, cfg.threshold)
     check = r3d.pose_check(cfg, data)
     assert (check["weights"] is not None) == matchability
     assert r3d.pose_check(cfg, data, head_estimate=False)["weights"] is None  # a host's confidences
-
-    def solved_fitness(seed):
-        R_s, t_s, _ = geometry.ransac_procrustes(
-            src_c, tgt_c, iterations=cfg.ransac_iterations, tau=cfg.ransac_tau,
-            generator=r3d.solver_generator(seed), **check,
-        )  # fmt: skip
-        return geometry.pose_fitness(
-            *views, R_s[None], t_s[None], cfg.fitness_radius, check["weights"]
-        )[0]
-
+    poses = []
     for seed in (0, 5):
-        score = r3d.chain_scorer("rigid3d", cfg, seed)["scorer"](matrix, cond)
-        assert score[0] == solved_fitness(seed)
-    assert 0.1 < solved_fitness(0) < 1 and solved_fitness(0) != solved_fitness(5)  # draws differ
+        score, extras = r3d.chain_scorer("rigid3d", cfg, seed)["scorer"](matrix, cond)
+        sample = SampleOutput(matrix, torch.zeros(1, dtype=torch.int64), extras=extras)
+        R_j, t_j, inlier = r3d.judged_pose(sample, src_c, tgt_c, index, tau=cfg.ransac_tau)
+        assert torch.equal(R_j, extras["R"][0]) and torch.equal(t_j, extras["t"][0])
+        fitness = geometry.pose_fitness(*views, R_j[None], t_j[None], cfg.fitness_radius,
+                                        check["weights"])[0]  # fmt: skip
+        assert fitness == score[0] and 0.1 < fitness < 1
+        close = (src_c.double() @ R_j.T + t_j - tgt_c.double()).norm(dim=-1) < cfg.ransac_tau
+        assert torch.equal(inlier, close) and int(inlier.sum()) >= 3
+        other = r3d.judged_pose(sample, src_c, tgt_c, index, tau=cfg.ransac_tau,
+                                same_matches=False)  # fmt: skip
+        assert torch.equal(other[2], close)  # a read-out of other matches: inliers of the pose
+        poses.append(R_j)
+    assert not torch.equal(poses[0], poses[1])  # the draws differ: the test can fail
+    one_chain = SampleOutput(matrix, torch.zeros(1, dtype=torch.int64))
+    assert r3d.judged_pose(one_chain, src_c, tgt_c, index, tau=cfg.ransac_tau) is None
+    assert r3d.judged_pose(None, src_c, tgt_c, index, tau=cfg.ransac_tau) is None
 
 
 def test_config_and_task_errors():
@@ -294,8 +297,9 @@ def test_ransac_procrustes_lets_the_clouds_pick_among_the_most_supported_poses()
 
 
 def test_ransac_procrustes_returns_the_checked_hypothesis_as_drawn():
-    """Near-miss matches within tau of the true pose pull a refit towards their drifted pose;
-    scored as drawn, the hypothesis of three true matches is the true pose exactly."""
+    """Near-miss matches within tau of the true pose agree on a drifted pose; checked on the
+    views and returned as drawn, the hypothesis of three true matches is the true pose exactly
+    (no refit on its inliers pulls it towards the drifted consensus)."""
     g = torch.Generator().manual_seed(2)
     cloud = torch.rand(400, 3, generator=g, dtype=torch.float64)
     R, t = _rotation(30.0), torch.tensor([0.1, 0.2, -0.1], dtype=torch.float64)
@@ -308,15 +312,11 @@ def test_ransac_procrustes_returns_the_checked_hypothesis_as_drawn():
     raw = geometry.ransac_procrustes(src, tgt, generator=torch.Generator().manual_seed(3), **kw)
     torch.testing.assert_close(raw[0], R, atol=1e-6, rtol=0)
     torch.testing.assert_close(raw[1], t, atol=1e-6, rtol=0)
-    refit = geometry.ransac_procrustes(
-        src, tgt, generator=torch.Generator().manual_seed(3), refit=True, **kw
-    )
-    assert (refit[0] - R).abs().max() > 0.01
     full = geometry.ransac_procrustes(
         src, tgt, generator=torch.Generator().manual_seed(3), coarse_points=0, **kw
     )
     assert torch.equal(full[0], raw[0])  # the first pass keeps the winner of the full check
-    for name, bad in (("coarse_points", -1), ("finalists", 0), ("refit", 1)):
+    for name, bad in (("coarse_points", -1), ("finalists", 0)):
         with pytest.raises(ValueError, match=name):
             geometry.ransac_procrustes(src, tgt, **{**kw, name: bad})
 

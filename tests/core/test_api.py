@@ -136,9 +136,8 @@ def test_padded_item_equals_item_alone():
     assert (padded[:, 4:] == 0).all() and (padded[:, :, 6:] == 0).all()
 
 
-@pytest.mark.parametrize("timestep_embedding", [False, True])
-def test_every_parameter_gets_a_gradient(timestep_embedding):
-    head = small_head(timestep_embedding=timestep_embedding, dustbin=True)
+def test_every_parameter_gets_a_gradient():
+    head = small_head(dustbin=True)
     cond = make_cond()
     target = torch.zeros(2, 5, 7)
     target[:, torch.arange(5), torch.arange(5)] = 1
@@ -186,13 +185,15 @@ def test_sample_shapes_trajectory_and_determinism():
 
 
 def test_sample_reads_x_once_and_still_never_returns_nan(monkeypatch):
-    from diffreg_plugin import api
+    from diffreg_plugin import denoiser
 
     head = small_head().eval()
     cond = make_cond()
     reads = []
-    real = api.check_finite
-    monkeypatch.setattr(api, "check_finite", lambda name, x: (reads.append(name), real(name, x)))
+    real = denoiser.check_finite
+    monkeypatch.setattr(
+        denoiser, "check_finite", lambda name, x: (reads.append(name), real(name, x))
+    )
     head.sample(cond, num_steps=3)
     assert not any(name == "x_t" for name in reads) and reads[-1].startswith("sample:")
     with pytest.raises(ValueError, match="x_t: contains NaN"):  # a direct step still checks

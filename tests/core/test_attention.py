@@ -1,4 +1,4 @@
-"""Attention blocks: masks, rotary codes, the interleaved stack, timestep embeddings."""
+"""Attention blocks: masks, rotary codes, the interleaved stack."""
 
 from __future__ import annotations
 
@@ -7,7 +7,6 @@ import torch
 from diffreg_plugin.attention import (
     AttentionLayer,
     InterleavedTransformer,
-    TimestepEmbedding,
     apply_rotary,
     rotate_half,
 )
@@ -60,9 +59,3 @@ def test_interleaved_stack_is_symmetric_in_its_sides():
     swapped_b, swapped_a = stack(b, a)
     torch.testing.assert_close(out_a, swapped_a)
     torch.testing.assert_close(out_b, swapped_b)
-
-
-def test_timestep_embedding_distinguishes_timesteps():
-    emb = TimestepEmbedding(9)
-    out = emb(torch.tensor([0, 1, 999]))
-    assert out.shape == (3, 9) and not torch.allclose(out[0], out[2])

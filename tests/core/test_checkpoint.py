@@ -128,6 +128,39 @@ def test_unknown_name_config_mismatch_and_state_mismatch_raise(tmp_path):
         checkpoint.load_head(path)
 
 
+RETIRED_OFF = {"timestep_embedding": False, "self_condition": 0.0, "wrong_match_share": 0.0,
+               "wrong_match_ratio": 0.9}  # fmt: skip
+RETIRED_ON = {"timestep_embedding": True, "self_condition": 0.5, "wrong_match_share": 0.3,
+              "wrong_match_ratio": 0.5}  # fmt: skip
+
+
+def _with_config(values):
+    def change(p):
+        config = json.loads(p["modules"]["head"]["config"])
+        config.update(values)
+        p["modules"]["head"]["config"] = json.dumps(config)
+
+    return change
+
+
+def test_retired_options_load_when_off_and_refuse_otherwise(tmp_path):
+    """Checkpoints saved with the removed training experiments (the shipped weights hold them
+    off) still load; one that ran an experiment names the option it relied on."""
+    head, cond = _head(), _cond()
+    path = checkpoint.save_head(head, tmp_path / "off.pt")
+    _rewrite(path, _with_config(RETIRED_OFF))
+    loaded = checkpoint.load_head(path)
+    assert torch.equal(_sample(loaded, cond), _sample(head, cond))
+    assert not set(RETIRED_OFF) & set(loaded.config.to_dict())
+    for key, value in RETIRED_ON.items():
+        path = checkpoint.save_head(head, tmp_path / f"{key}.pt")
+        _rewrite(path, _with_config({key: value}))
+        with pytest.raises(ValueError, match=f"option '{key}' was removed.*got {value!r}"):
+            checkpoint.load_head(path)
+    with pytest.raises(ValueError, match="option 'self_condition' was removed.*drop it"):
+        create_denoiser("generic", feat_dim=8, self_condition=0.0)
+
+
 def test_only_local_files_are_read(tmp_path):
     with pytest.raises(ValueError, match="local file"):
         checkpoint.load_head("https://example.com/head.pt")

@@ -1,5 +1,5 @@
-"""The reverse chain: hard / soft estimates, fresh / DDIM re-noising, self-conditioning,
-multi-hypothesis sampling and its scorers."""
+"""The reverse chain: hard / soft estimates, fresh / DDIM re-noising, multi-hypothesis
+sampling, its scorers and what they hand back."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import pytest
 import torch
 
 import diffreg_plugin as drp
-from diffreg_plugin.api import MatchingCondition, create_denoiser
-from diffreg_plugin.diffusion import DDIMSampler, NoiseSchedule, inject_wrong_matches, q_sample
+from diffreg_plugin.api import MatchingCondition, Views, create_denoiser
+from diffreg_plugin.diffusion import DDIMSampler, NoiseSchedule, q_sample
 from diffreg_plugin.heads.points3d import Deformable3DConfig
 from diffreg_plugin.hypotheses import (
     flow_fitness_score,
@@ -78,10 +78,10 @@ class Recorder:
         ({"renoise": "ancestral"}, "renoise"),
         ({"x0_threshold": 1.0}, "x0_threshold"),
         ({"x0_threshold": -0.1}, "x0_threshold"),
-        ({"self_condition": 1.5}, "self_condition"),
-        ({"self_condition": True}, "self_condition"),
-        ({"wrong_match_share": 1.5}, "wrong_match_share"),
-        ({"wrong_match_ratio": 1.0}, "wrong_match_ratio"),
+        ({"self_condition": 0.0}, "'self_condition' was removed"),
+        ({"wrong_match_share": 0.5}, "'wrong_match_share' was removed"),
+        ({"wrong_match_ratio": 0.9}, "'wrong_match_ratio' was removed"),
+        ({"timestep_embedding": True}, "'timestep_embedding' was removed"),
     ],
 )
 def test_chain_options_are_validated(overrides, match):
@@ -186,93 +186,6 @@ def test_ddpm_steps_draw_the_configured_noise_model():
     assert gauss.prev_sample.abs().max() > 1.5 * sigma
 
 
-# ----- self-conditioning -------------------------------------------------------------------------
-def test_self_conditioning_trains_every_parameter_and_keeps_the_target():
-    head = small_head(self_condition=1.0).train()
-    cond = make_cond()
-    gt = permutation(2, 6, 5)
-    out = head.training_loss(cond, gt, generator=torch.Generator().manual_seed(0))
-    out.loss.backward()
-    assert torch.isfinite(out.loss)
-    assert all(p.grad is not None for p in head.parameters())
-    off = small_head(self_condition=0.0).train()
-    plain = off.training_loss(cond, gt, generator=torch.Generator().manual_seed(0))
-    assert not torch.equal(plain.loss, out.loss)  # the input was the head's own estimate
-
-
-def test_self_conditioning_off_leaves_the_random_stream_alone():
-    head = small_head().train()
-    cond, gt = make_cond(), permutation(2, 6, 5)
-    g = torch.Generator().manual_seed(3)
-    head.training_loss(cond, gt, generator=g)
-    h = torch.Generator().manual_seed(3)
-    t = torch.randint(0, 1000, (2,), generator=h)
-    drp.sample_noise((2, 6, 5), generator=h)
-    assert torch.equal(torch.rand(3, generator=g), torch.rand(3, generator=h)) and t.numel()
-
-
-# ----- wrong matches in the training inputs -------------------------------------------------------
-def _wrong_share(out, gt):
-    total = out.sum((1, 2))
-    return (total - (out * gt).sum((1, 2))) / total
-
-
-def test_injected_wrong_matches_reach_about_the_asked_share_and_stay_a_partial_permutation():
-    B, M, N = 32, 96, 80
-    gt = torch.zeros(B, M, N)
-    gt[:, torch.arange(30), torch.arange(30) * 2] = 1.0  # 30 matches an item
-    mask0 = torch.ones(B, M, dtype=torch.bool)
-    mask1 = torch.ones(B, N, dtype=torch.bool)
-    mask1[:, -10:] = False
-    before = gt.clone()
-    g = torch.Generator().manual_seed(0)
-    assert torch.equal(inject_wrong_matches(gt, mask0, mask1, torch.zeros(B), generator=g), gt)
-    for ratio in (0.3, 0.8):
-        out = inject_wrong_matches(gt, mask0, mask1, torch.full((B,), ratio), generator=g)
-        share = float(_wrong_share(out, gt).mean())
-        assert ratio - 0.12 < share <= ratio + 0.02, (ratio, share)
-        assert out.sum(1).max() <= 1 and out.sum(2).max() <= 1  # one 1 per row and column
-        assert not out[:, :, -10:].any()  # no match in an invalid column
-    assert torch.equal(gt, before)  # the caller's matrix is left alone
-
-
-def test_injection_leaves_items_without_matches_and_empty_inputs_alone():
-    gt = permutation(2, 6, 5)
-    gt[1] = 0.0
-    masks = torch.ones(2, 6, dtype=torch.bool), torch.ones(2, 5, dtype=torch.bool)
-    g = torch.Generator().manual_seed(0)
-    out = inject_wrong_matches(gt, *masks, torch.full((2,), 0.9), generator=g)
-    assert torch.equal(out[1], gt[1])
-    empty = inject_wrong_matches(torch.zeros(2, 0, 5), masks[0][:, :0], masks[1],
-                                 torch.full((2,), 0.5))  # fmt: skip
-    assert empty.shape == (2, 0, 5)
-    with pytest.raises(ValueError, match="ratio"):
-        inject_wrong_matches(gt, *masks, torch.full((3,), 0.5))
-    with pytest.raises(ValueError, match="mask1"):
-        inject_wrong_matches(gt, masks[0], masks[1][:, :4], torch.full((2,), 0.5))
-    assert inject_wrong_matches(gt[:0], masks[0][:0], masks[1][:0], torch.zeros(0)).shape[0] == 0
-
-
-def test_wrong_match_share_changes_the_input_not_the_target():
-    cond, gt = make_cond(M=12, N=12), permutation(2, 12, 12)
-    t = torch.full((2,), 50)
-    seen = {}
-    for share in (0.0, 1.0):
-        head = small_head(wrong_match_share=share, wrong_match_ratio=0.9).train()
-        with Recorder(head, lambda m, c: m) as rec:
-            out = head.training_loss(cond, gt, t=t, generator=torch.Generator().manual_seed(1))
-        seen[share] = rec.inputs[0][0]
-        target = head._loss_fn(out.x0_pred, gt, cond.mask0, cond.mask1, **head._loss_kwargs())
-        assert torch.allclose(out.loss, target)  # scored against the ground truth
-    assert not torch.equal(seen[0.0], seen[1.0])
-    injected = head._with_wrong_matches(gt, cond, torch.Generator().manual_seed(1))
-    assert not torch.equal(injected, gt) and injected.sum(2).max() <= 1  # wrong matches went in
-    off = small_head().train()
-    with Recorder(off, lambda m, c: m) as rec:
-        off.training_loss(cond, gt, t=t, generator=torch.Generator().manual_seed(1))
-    assert torch.equal(rec.inputs[0][0], seen[0.0])  # share 0 draws nothing extra
-
-
 # ----- multi-hypothesis sampling -----------------------------------------------------------------
 def test_best_of_k_returns_the_top_scored_chain_and_the_agreement():
     head = small_head()
@@ -311,6 +224,76 @@ def test_best_of_k_with_the_registered_scorer_and_bad_scorers():
         head.sample(cond, 2, num_samples=2, scorer=3)
     with pytest.raises(ValueError, match="num_samples"):
         head.sample(cond, 2, num_samples=0)
+
+
+def test_best_of_k_hands_back_the_chosen_chains_extras():
+    head = small_head()
+    cond = make_cond()
+    K = 3
+
+    def with_extras(matrix, c, *, threshold, rows=False):
+        chain = torch.arange(matrix.shape[0])
+        scores = (chain % K == 1).to(matrix.dtype)  # picks chain 1 of each item
+        if rows:
+            scores = scores[:, None].expand(-1, matrix.shape[1])
+        return scores, {"chain": chain, "sum": matrix.sum((1, 2))[:, None]}
+
+    out = head.sample(cond, 2, num_samples=K, scorer=with_extras)
+    assert out.extras["chain"].tolist() == [1, 4]  # item b's chain b K + 1
+    chains = head.sample(cond.repeat_items(K), 2)
+    torch.testing.assert_close(out.extras["sum"][:, 0], chains.matrix[1::K].sum((1, 2)))
+    assert head.sample(cond, 2, num_samples=K, scorer=with_extras, combine="rows").extras is None
+    assert head.sample(cond, 2, num_samples=K, combine="mean").extras is None
+    assert head.sample(cond, 2, num_samples=K).extras is None  # a scorer without extras
+    assert head.sample(cond, 2).extras is None  # one chain: no scorer runs
+
+    def bad(matrix, c, *, threshold):
+        return matrix.sum((1, 2)), {"pose": torch.zeros(2, 3)}  # not one entry per chain
+
+    with pytest.raises(ValueError, match=re.escape("scorer: extras['pose']: expected a tensor")):
+        head.sample(cond, 2, num_samples=K, scorer=bad)
+
+
+def test_best_of_k_returns_the_pose_rigid_fitness_judged_for_the_chosen_chain():
+    head = small_head("rigid3d", voxel_size=0.3)
+    g = torch.Generator().manual_seed(3)
+    pos0 = torch.rand(2, 6, 3, generator=g)
+    src = [torch.rand(50, 3, generator=g) for _ in range(2)]
+    cond = make_cond(M=6, N=6, pos0=pos0, pos1=pos0 + 0.1, views=Views(src, [s + 0.1 for s in src]))
+    with Recorder(head, lambda m, c: 0.5 * torch.eye(6) + 0.4 * m):  # true matches, per chain
+        out = head.sample(cond, 2, num_samples=4, scorer="rigid_fitness")
+    assert set(out.extras) == {"R", "t", "inliers"}
+    assert out.extras["R"].shape == (2, 3, 3) and out.extras["inliers"].shape == (2, 6, 6)
+    assert out.extras["inliers"].any(-1).all()  # a pose from every row's match
+    torch.testing.assert_close(out.extras["t"], torch.full((2, 3), 0.1, dtype=torch.float64))
+    # the scorer is deterministic (seeded triplets): the chosen chains score again to their
+    # own score and the very pose and inliers that came back
+    again, pose = rigid_fitness_score(out.matrix, cond, threshold=head.config.x0_threshold)
+    assert torch.equal(again.to(out.scores.dtype), out.scores.max(1).values)
+    for key in ("R", "t", "inliers"):
+        assert torch.equal(pose[key], out.extras[key])
+
+
+def test_views_are_a_validated_field_repeated_with_the_items():
+    src = [torch.rand(7, 3), torch.rand(4, 3, dtype=torch.float64)]
+    tgt = [torch.rand(5, 3), torch.rand(6, 3)]
+    cond = make_cond(views=Views(src, tgt))
+    assert isinstance(cond.views, Views) and cond.views.source[1] is src[1]
+    big = cond.repeat_items(3)
+    assert [len(side) for side in big.views] == [6, 6]
+    assert big.views[0][2] is src[0] and big.views[0][3] is src[1] and big.views[1][5] is tgt[1]
+    assert dataclasses.replace(cond, views=None).repeat_items(2).views is None
+    for views, match in [
+        ((src, tgt), re.escape("views: expected Views(source=..., target=...)") + ".*a tuple"),
+        (Views(src, tgt[:1]), re.escape("views.target: expected") + ".*got 1 cloud"),
+        (Views(src, [tgt[0], tgt[1][:, :2]]), re.escape("views.target[1]: expected shape (*, 3)")),
+        (Views(src, [tgt[0], tgt[1].long()]), re.escape("views.target[1]: expected a floating")),
+        (Views(torch.rand(2, 7, 3), tgt), re.escape("views.source: expected")),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            make_cond(views=views)
+    with pytest.raises(ValueError, match=re.escape("extras['clouds']") + ".*views="):
+        make_cond(extras={"clouds": tuple(zip(src, tgt))})
 
 
 def test_best_of_k_on_empty_sides():
@@ -386,9 +369,9 @@ def test_rigid_fitness_prefers_the_chain_whose_pose_fits_the_views():
     R, R_drift = R.double(), R_drift.double()
     x = torch.rand(40, 3, generator=g, dtype=torch.float64)
     y = torch.cat([x @ R.T + 0.1, x @ R_drift.T + 0.25])  # true and drifted partners
-    views = ((cloud, cloud @ R.T + 0.1),)
+    views = Views((cloud,), (cloud @ R.T + 0.1,))
     cond = MatchingCondition(torch.zeros(1, 40, 4), torch.zeros(1, 80, 4), pos0=x[None],
-                             pos1=y[None], extras={"clouds": views})  # fmt: skip
+                             pos1=y[None], views=views)  # fmt: skip
     true, drift = torch.zeros(1, 40, 80), torch.zeros(1, 40, 80)
     true[0, torch.arange(10), torch.arange(10)] = 1  # 10 matches under the true pose
     drift[0, torch.arange(30), 40 + torch.arange(30)] = 1  # 30 under a drifted one
@@ -396,20 +379,28 @@ def test_rigid_fitness_prefers_the_chain_whose_pose_fits_the_views():
     pair = cond.repeat_items(3)
     options = dict(threshold=0.5, radius=0.02, hypotheses=200)
     inliers = rigid_inlier_score(chains, pair, threshold=0.5, radius=0.02)
-    fitness = rigid_fitness_score(chains, pair, fitness_radius=0.01, matchability=False, **options)
+    fitness, pose = rigid_fitness_score(
+        chains, pair, fitness_radius=0.01, matchability=False, **options
+    )
     assert inliers[1] > inliers[0] and fitness[0] > 0.99 > 0.5 > fitness[1]
     assert fitness[2] == 0 and fitness.dtype == torch.float64  # no match, no pose
+    # the pose each chain was judged by: the true one for the true chain, none for no match
+    assert pose["R"].shape == (3, 3, 3) and pose["t"].shape == (3, 3)
+    torch.testing.assert_close(pose["R"][0], R, atol=1e-6, rtol=0)
+    torch.testing.assert_close(pose["t"][0], torch.full((3,), 0.1, dtype=torch.float64))
+    assert torch.equal(pose["inliers"][0], true.bool()[0])  # its 10 matches, all inliers
+    assert not pose["inliers"][2].any() and torch.equal(pose["R"][2], torch.eye(3).double())
+    assert pose["inliers"].shape == (3, 40, 80) and pose["inliers"][1].sum() >= 3
     # weighted, the true chain's 10 matched rows leave most of the fully overlapping views
     # predicted unmatched: contact there counts against it, and it scores below 0
-    weighted = rigid_fitness_score(chains, pair, fitness_radius=0.01, **options)
+    weighted, _ = rigid_fitness_score(chains, pair, fitness_radius=0.01, **options)
     assert weighted[0] < 0 < fitness[0] and weighted[2] == 0
     with pytest.raises(ValueError, match="matchability"):
         rigid_fitness_score(chains, pair, matchability=1, **options)
-    with pytest.raises(ValueError, match="clouds"):
+    with pytest.raises(ValueError, match="needs cond.views"):
         rigid_fitness_score(chains, rigid_pair().repeat_items(3), **options)
-    two = dataclasses.replace(pair, extras={"clouds": cond.extras["clouds"] * 2})
-    with pytest.raises(ValueError, match="do not divide"):
-        rigid_fitness_score(chains, two, **options)
+    with pytest.raises(ValueError, match="cond.views holds 1 items, the matrix 3"):
+        rigid_fitness_score(chains, cond, **options)
 
 
 def test_flow_fitness_prefers_the_chain_whose_flow_lays_the_views_on_each_other():
@@ -422,9 +413,9 @@ def test_flow_fitness_prefers_the_chain_whose_flow_lays_the_views_on_each_other(
 
     x = cloud[::10]  # 40 superpoints of the source view
     y = torch.cat([bend(x), bend(x).flip(0)])  # true partners, then a reversed copy
-    views = ((cloud, bend(cloud)),)
+    views = Views((cloud,), (bend(cloud),))
     cond = MatchingCondition(torch.zeros(1, 40, 4), torch.zeros(1, 80, 4), pos0=x[None],
-                             pos1=y[None], extras={"clouds": views})  # fmt: skip
+                             pos1=y[None], views=views)  # fmt: skip
     true, wrong = torch.zeros(1, 40, 80), torch.zeros(1, 40, 80)
     true[0, torch.arange(40), torch.arange(40)] = 1
     wrong[0, torch.arange(40), torch.arange(40)] = 1
@@ -437,16 +428,11 @@ def test_flow_fitness_prefers_the_chain_whose_flow_lays_the_views_on_each_other(
     # a translation seen through one anchor lays every point exactly on the target
     shift = MatchingCondition(torch.zeros(1, 1, 4), torch.zeros(1, 1, 4), pos0=x[None, :1],
                               pos1=x[None, :1] + 0.3,
-                              extras={"clouds": ((cloud, cloud + 0.3),)})  # fmt: skip
+                              views=Views((cloud,), (cloud + 0.3,)))  # fmt: skip
     one = flow_fitness_score(torch.ones(1, 1, 1), shift, threshold=0.5, points=7)
     assert torch.allclose(one, torch.ones(1, dtype=torch.float64))
-    with pytest.raises(ValueError, match="clouds"):
-        flow_fitness_score(chains, dataclasses.replace(cond, extras={}).repeat_items(3))
-    bad = dataclasses.replace(cond, extras={"clouds": ((cloud, cloud[:, :2]),)})
-    with pytest.raises(ValueError, match=re.escape("cond.extras['clouds'][0][1]")):
-        flow_fitness_score(chains, bad.repeat_items(3))
-    with pytest.raises(ValueError, match="pair"):
-        flow_fitness_score(chains, dataclasses.replace(cond, extras={"clouds": (cloud,)}))
+    with pytest.raises(ValueError, match="needs cond.views"):
+        flow_fitness_score(chains, dataclasses.replace(cond, views=None).repeat_items(3))
     with pytest.raises(ValueError, match="points"):
         flow_fitness_score(chains, cond.repeat_items(3), points=0)
 
@@ -461,9 +447,9 @@ def test_flow_fitness_rows_score_each_rows_neighbourhood():
     y = torch.cat([x, far])
     mask0 = torch.ones(1, 60, dtype=torch.bool)
     mask0[0, -1] = False  # a padded row scores 0
-    views = ((cloud, cloud),)
+    views = Views((cloud,), (cloud,))
     cond = MatchingCondition(torch.zeros(1, 60, 4), torch.zeros(1, 120, 4), mask0=mask0,
-                             pos0=x[None], pos1=y[None], extras={"clouds": views})  # fmt: skip
+                             pos0=x[None], pos1=y[None], views=views)  # fmt: skip
     good, bad = torch.zeros(1, 60, 120), torch.zeros(1, 60, 120)
     good[0, torch.arange(60), torch.arange(60)] = 1
     bad[0, torch.arange(60), torch.where(left, 60 + torch.arange(60), torch.arange(60))] = 1

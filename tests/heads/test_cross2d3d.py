@@ -379,7 +379,6 @@ def test_config_defaults_registry_and_validation():
     assert (cfg.noise, cfg.projection, cfg.dustbin, cfg.embedding) == (
         "gaussian", "sinkhorn", True, "lifted_procrustes_fourier",
     )  # fmt: skip
-    assert not cfg.timestep_embedding
     assert Cross2D3DConfig.from_json(cfg.replace(d_model=48).to_json()) == cfg.replace(d_model=48)
     assert DENOISERS.get("cross2d3d") is Cross2D3DDenoiser
     with pytest.raises(ValueError, match="feat_dim"):
@@ -401,14 +400,13 @@ def float_problem(dtype=torch.float32, **kwargs):
 @pytest.mark.parametrize("name", EMBEDDING_NAMES)
 def test_forward_shapes_and_every_parameter_gets_a_gradient(name):
     cond, target = float_problem()
-    for overrides in ({}, {"timestep_embedding": True}):
-        head = small_head(name, **overrides)
-        out = head.training_loss(cond, target, generator=torch.Generator().manual_seed(0))
-        out.loss.backward()
-        missing = [n for n, p in head.named_parameters()
-                   if p.grad is None or not p.grad.abs().sum() > 0]  # fmt: skip
-        assert not missing, missing
-        assert out.x0_pred.shape == (2, 10, 13) and torch.isfinite(out.x0_pred).all()
+    head = small_head(name)
+    out = head.training_loss(cond, target, generator=torch.Generator().manual_seed(0))
+    out.loss.backward()
+    missing = [n for n, p in head.named_parameters()
+               if p.grad is None or not p.grad.abs().sum() > 0]  # fmt: skip
+    assert not missing, missing
+    assert out.x0_pred.shape == (2, 10, 13) and torch.isfinite(out.x0_pred).all()
 
 
 @pytest.mark.parametrize("name", EMBEDDING_NAMES)

@@ -301,7 +301,7 @@ def test_rows_sum_to_one_with_softmax_projection():
 
 @pytest.mark.parametrize(
     "overrides",
-    [{}, {"agg_size": 1, "timestep_embedding": True, "warp_layers": 2},
+    [{}, {"agg_size": 1, "warp_layers": 2},
      {"input_read": "projection", "projection": "softmax"}],
 )  # fmt: skip
 def test_every_parameter_gets_a_gradient(overrides):

@@ -268,7 +268,7 @@ def test_configs_defaults_and_validation():
     assert (cfg.noise, cfg.embedding, cfg.projection, cfg.dustbin) == (
         "rigid", "procrustes_rotary", "sinkhorn", True,
     )  # fmt: skip
-    assert not cfg.timestep_embedding and cfg.voxel_size == 0.08
+    assert cfg.voxel_size == 0.08
     dcfg = Deformable3DConfig()
     assert (dcfg.noise, dcfg.embedding, dcfg.voxel_size) == ("gaussian", "flow_rotary", 0.04)
     assert Rigid3DConfig.from_json(cfg.replace(d_model=48).to_json()) == cfg.replace(d_model=48)
@@ -285,7 +285,7 @@ def test_configs_defaults_and_validation():
 
 @pytest.mark.parametrize("name", ["rigid3d", "deformable3d"])
 def test_forward_shapes_and_gradients(name):
-    head = small_head(name, timestep_embedding=True, rotary_logits=True)
+    head = small_head(name, rotary_logits=True)
     cond, target = make_problem()
     out = head.training_loss(cond, target, generator=torch.Generator().manual_seed(0))
     out.loss.backward()
@@ -294,7 +294,7 @@ def test_forward_shapes_and_gradients(name):
     ]
     assert not missing, missing
     assert out.x0_pred.shape == (2, 5, 7) and torch.isfinite(out.x0_pred).all()
-    # Default options too (no timestep embedding, plain logits).
+    # Default options too (plain logits).
     head = small_head(name)
     head.training_loss(cond, target, generator=torch.Generator().manual_seed(1)).loss.backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head.parameters())

@@ -16,7 +16,8 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from diffreg_plugin.api import MatchingCondition, MatchingMatrixDenoiser, create_denoiser
+from diffreg_plugin.condition import MatchingCondition
+from diffreg_plugin.denoiser import MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.projections import dual_softmax
 
 

@@ -76,8 +76,8 @@ def run_3d(
 
 def run_permutation(seeds: Sequence[int] = (0, 1), train_steps: int = 600) -> Dict[str, Any]:
     """Every variant of the generic head on the synthetic permutation problem."""
-    from diffreg_plugin.api import create_denoiser
     from diffreg_plugin.bench.data import permutation as P
+    from diffreg_plugin.denoiser import create_denoiser
 
     rows: Dict[str, List[float]] = {}
     for seed in seeds:

@@ -54,7 +54,6 @@ from diffreg_plugin.adapters.lightglue import (
     gt_assignment,
     gt_matches_from_homography,
 )
-from diffreg_plugin.api import MatchingCondition, MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.bench.baselines.classical2d import estimate_homography
 from diffreg_plugin.bench.data import images2d
 from diffreg_plugin.bench.reporting import (
@@ -66,7 +65,9 @@ from diffreg_plugin.bench.reporting import (
 )
 from diffreg_plugin.bench.runners.matching2d import auc_rows
 from diffreg_plugin.bench.training import warmup_cosine
+from diffreg_plugin.condition import MatchingCondition
 from diffreg_plugin.config import Config
+from diffreg_plugin.denoiser import MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.hosts.lightglue import detect, lightglue_data
 from diffreg_plugin.wrap import unwrap, wrap
 

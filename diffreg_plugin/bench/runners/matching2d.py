@@ -77,7 +77,6 @@ from torch import Tensor
 from diffreg_plugin import metrics
 from diffreg_plugin._checks import check_tensor
 from diffreg_plugin._io import atomic_path, write_json
-from diffreg_plugin.api import LossOutput, MatchingCondition, create_denoiser
 from diffreg_plugin.bench.baselines.classical2d import (
     estimate_homography,
     estimate_relative_pose,
@@ -93,7 +92,9 @@ from diffreg_plugin.bench.reporting import (
     paired_bootstrap,
     summarize_seeds,
 )
+from diffreg_plugin.condition import MatchingCondition
 from diffreg_plugin.config import Config
+from diffreg_plugin.denoiser import LossOutput, create_denoiser
 from diffreg_plugin.diffusion import q_sample
 from diffreg_plugin.heads.image2d import Image2DDenoiser
 from diffreg_plugin.hosts.eloftr import (

@@ -18,7 +18,8 @@ from typing import Callable
 import torch
 
 from diffreg_plugin._io import write_json
-from diffreg_plugin.api import MatchingCondition, create_denoiser
+from diffreg_plugin.condition import MatchingCondition
+from diffreg_plugin.denoiser import create_denoiser
 from diffreg_plugin.projections import sinkhorn
 
 

@@ -76,7 +76,6 @@ from torch import Tensor
 
 from diffreg_plugin import metrics
 from diffreg_plugin._io import atomic_path, write_json
-from diffreg_plugin.api import MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.bench.data import images2d as data2d
 from diffreg_plugin.bench.reporting import (
     Progress,
@@ -87,6 +86,7 @@ from diffreg_plugin.bench.reporting import (
 )
 from diffreg_plugin.bench.training import warmup_cosine
 from diffreg_plugin.config import Config
+from diffreg_plugin.denoiser import MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.hosts.matr2d3d import Matr2D3DHost, Matr2D3DHostLoss, make_matr2d3d_batch
 from diffreg_plugin.pnp import weighted_pnp
 from diffreg_plugin.wrap import unwrap, wrap

@@ -37,7 +37,8 @@ Read-out (the same for every learned row): matches are the mutual maxima of the 
 ``threshold`` (:func:`~diffreg_plugin.geometry.extract_matches`), between the coarse
 superpoints. Rigid pose: :func:`ransac_procrustes` over those matches (3-point hypotheses;
 of the ``fitness_candidates`` with the most inliers, the one that lays the most source points
-within ``fitness_radius`` of the target view wins, as drawn).
+within ``fitness_radius`` of the target view wins, as drawn); the best-of-K rows take the pose
+their scorer judged, which the sample carries (:func:`judged_pose`).
 Non-rigid flow: each point's flow blended from its 3 nearest matched source superpoints
 (inverse distance, :func:`interpolate_flow`).
 
@@ -89,7 +90,6 @@ from torch import Tensor
 from diffreg_plugin import metrics
 from diffreg_plugin._checks import check_int
 from diffreg_plugin._io import write_json
-from diffreg_plugin.api import MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.bench.data import pairs3d as data3d
 from diffreg_plugin.bench.reporting import (
     Progress,
@@ -101,6 +101,7 @@ from diffreg_plugin.bench.reporting import (
 )
 from diffreg_plugin.bench.training import warmup_cosine
 from diffreg_plugin.config import Config
+from diffreg_plugin.denoiser import MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.geometry import (
     icp_refine,
     interpolate_flow,
@@ -117,12 +118,12 @@ from diffreg_plugin.hosts.lepard import (
 from diffreg_plugin.pipelines.registration import (
     RegistrationConfig,
     chain_scorer,
+    judged_pose,
     load_pipeline,
     pose_check,
     read_matches,
-    solver_generator,
 )
-from diffreg_plugin.wrap import unwrap, wrap
+from diffreg_plugin.wrap import get_state, is_wrapped, unwrap, wrap
 
 __all__ = [
     "ORDERING",
@@ -197,9 +198,7 @@ class Registration3DConfig(Config):
     to a rotation of either cloud, see :class:`LepardHostConfig`). host_features: its
     ``input_features`` ("ppf"; "fpfh" adds FPFH descriptors, needs open3d).
     head_layers: attention layers of the head. match_radius: coarse ground-truth radius.
-    head_self_condition, head_matchability, head_wrong_matches: the head's
-    ``self_condition``, ``matchability_weight`` and ``wrong_match_share``; None = the head's
-    default.
+    head_matchability: the head's ``matchability_weight``; None = the head's default.
     steps: k of the Diff-Reg(steps=k) row. warm_start_t, warm_steps: the warm-start row.
     threshold: read-out threshold of every learned row (mutual maxima strictly above it).
     ransac_iterations, ransac_tau: the rigid pose solver (3-point hypotheses, inlier distance).
@@ -241,9 +240,7 @@ class Registration3DConfig(Config):
     host_frame: str = "raw"
     host_features: str = "ppf"
     head_layers: int = 4
-    head_self_condition: Optional[float] = None
     head_matchability: Optional[float] = None
-    head_wrong_matches: Optional[float] = None
     knn: int = 16
     voxel_size: float = 0.08
     match_radius: float = 0.06
@@ -266,6 +263,11 @@ class Registration3DConfig(Config):
 
     BOUNDS: ClassVar[Mapping[str, tuple]] = {
         "train_rotation_deg": (0, 180), "test_rotation_deg": (0, 180),
+    }  # fmt: skip
+    #: switched-off experiments of saved configs (the shipped weights hold them off)
+    RETIRED: ClassVar[Mapping[str, tuple]] = {
+        "fitness_refit": (False,), "head_self_condition": (None, 0.0),
+        "head_wrong_matches": (None, 0.0),
     }  # fmt: skip
 
     def __post_init__(self) -> None:
@@ -296,20 +298,10 @@ class Registration3DConfig(Config):
                 f"warm_start_t: expected 0 <= warm_start_t < 1000 with warm_steps <= "
                 f"warm_start_t + 1, got {self.warm_start_t} and {self.warm_steps}"
             )
-        for name in ("lr", "voxel_size", "match_radius", "ransac_tau", "fitness_radius",
-                     "fpfh_voxel"):  # fmt: skip
+        for name in ("lr", "match_radius"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected a number > 0, got {getattr(self, name)!r}")
-        if not self.flow_fitness_radius >= 0:
-            raise ValueError(
-                f"flow_fitness_radius: expected a number >= 0, got {self.flow_fitness_radius!r}"
-            )
-        if self.nonrigid_combine not in ("best", "rows"):
-            raise ValueError(
-                f"nonrigid_combine: expected 'best' or 'rows', got {self.nonrigid_combine!r}"
-            )
-        if not 0.0 <= self.threshold < 1.0:
-            raise ValueError(f"threshold: expected a number in [0, 1), got {self.threshold!r}")
+        self.readout()  # the read-out's own checks (radii, threshold, combine)
         if not isinstance(self.test_sets, tuple):
             raise ValueError(f"test_sets: expected a tuple of str, got {self.test_sets!r}")
         for entry in self.test_sets:
@@ -524,13 +516,9 @@ def build_host(cfg: Registration3DConfig, seed: int) -> LepardHost:
 def build_head(task: str, cfg: Registration3DConfig, seed: int) -> MatchingMatrixDenoiser:
     """The diffusion head (``rigid3d`` or ``deformable3d``), initial weights from ``seed``."""
     name = "rigid3d" if task == "rigid3d" else "deformable3d"
-    options = {
-        key: value
-        for key, value in (("self_condition", cfg.head_self_condition),
-                           ("matchability_weight", cfg.head_matchability),
-                           ("wrong_match_share", cfg.head_wrong_matches))
-        if value is not None
-    }  # fmt: skip
+    options = (
+        {} if cfg.head_matchability is None else {"matchability_weight": cfg.head_matchability}
+    )
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed + 7919)  # not the host's stream
         return create_denoiser(
@@ -665,19 +653,31 @@ def _evaluate_host(
     head_estimate: bool = False,
 ) -> List[Dict[str, Any]]:
     """Per-pair metrics of one learned row: host forward (wrapped or not), read-out, solver
-    (``head_estimate``: the read-out is the attached head's, see :func:`pose_check`)."""
+    (``head_estimate``: the read-out is the attached head's, see :func:`pose_check`). A
+    best-of-K row's pose is the one its scorer judged (:func:`judged_pose`)."""
     rows = []
     host.eval()
+    state = get_state(host) if is_wrapped(host) else None
+    same = state is not None and cfg.threshold == state.head.config.x0_threshold
     for pair, batch in zip(pairs, batches):
         start = time.perf_counter()
+        if state is not None:
+            state.last_sample = None  # this pair's sample, not the previous one's
         with torch.no_grad():
             data = host(dict(batch))
         src_c, tgt_c, index = read_matches(data["conf_matrix_pred"], data, cfg.threshold)
         if task == "rigid3d":
-            R, t, inliers = ransac_procrustes(
-                src_c, tgt_c, iterations=cfg.ransac_iterations, tau=cfg.ransac_tau,
-                generator=solver_generator(seed), **pose_check(cfg.readout(), data, head_estimate),
-            )  # fmt: skip
+            sample = state.last_sample if state is not None else None
+            judged = judged_pose(sample, src_c, tgt_c, index, tau=cfg.ransac_tau,
+                                 same_matches=same)  # fmt: skip
+            if judged is not None:
+                R, t, inliers = judged
+            else:
+                R, t, inliers = ransac_procrustes(
+                    src_c, tgt_c, iterations=cfg.ransac_iterations, tau=cfg.ransac_tau,
+                    generator=torch.Generator().manual_seed(int(seed)),
+                    **pose_check(cfg.readout(), data, head_estimate),
+                )  # fmt: skip
             if cfg.icp and bool(inliers.any()):
                 R, t, _ = icp_refine(
                     torch.from_numpy(pair.src), torch.from_numpy(pair.tgt), R, t,
@@ -877,10 +877,6 @@ def evaluate_rows(
 
 
 # ----- the runner -------------------------------------------------------------------------------
-#: Fields of saved configs that this config no longer has (switched-off experiments).
-RETIRED_FIELDS = frozenset({"fitness_refit"})
-
-
 def load_models(
     task: str, checkpoint: Optional[Path] = None
 ) -> Tuple[Dict[str, torch.nn.Module], Registration3DConfig, Dict[str, Any]]:
@@ -892,9 +888,7 @@ def load_models(
     if saved is None:
         return modules, make_config(d_model=int(modules["host"].config.d_model)), metadata
     values = {k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()}
-    cfg = Registration3DConfig.from_dict(
-        {k: v for k, v in values.items() if k not in RETIRED_FIELDS}
-    )
+    cfg = Registration3DConfig.from_dict(values)  # retired fields dropped at their off values
     return modules, cfg, metadata
 
 
@@ -1228,7 +1222,6 @@ def main(args: Any) -> int:
     options = {"iterations": "iterations", "test_pairs": "test_pairs", "test_sets": "test_sets",
                "train_rotation": "train_rotation_deg", "host_frame": "host_frame",
                "host_features": "host_features",
-               "head_wrong_matches": "head_wrong_matches",
                "fitness_candidates": "fitness_candidates",
                "flow_fitness_radius": "flow_fitness_radius",
                "nonrigid_combine": "nonrigid_combine"}  # fmt: skip

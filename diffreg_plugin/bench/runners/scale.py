@@ -48,7 +48,8 @@ import torch
 from torch import Tensor, nn
 
 from diffreg_plugin._io import write_json
-from diffreg_plugin.api import MatchingCondition, MatchingMatrixDenoiser, create_denoiser
+from diffreg_plugin.condition import MatchingCondition
+from diffreg_plugin.denoiser import MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.projections import _masked_softmax, dual_softmax, sinkhorn
 
 __all__ = ["main", "run", "format_report"]

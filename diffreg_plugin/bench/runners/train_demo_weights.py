@@ -254,9 +254,9 @@ def train_image2d(out_dir: Path, *, seed: int = 0, progress: bool = True, **over
     Returns:
         The checkpoint's path.
     """
-    from diffreg_plugin.api import create_denoiser
     from diffreg_plugin.bench.data.images2d import HomographyPairs
     from diffreg_plugin.checkpoint import save_modules
+    from diffreg_plugin.denoiser import create_denoiser
     from diffreg_plugin.hosts.eloftr import ELoFTRHost, ELoFTRHostLoss, train_host
     from diffreg_plugin.wrap import unwrap, wrap
 
