@@ -100,7 +100,6 @@ from diffreg_plugin.bench.reporting import (
     summarize_seeds,
 )
 from diffreg_plugin.bench.training import warmup_cosine
-from diffreg_plugin.config import Config
 from diffreg_plugin.denoiser import MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.geometry import (
     icp_refine,
@@ -176,9 +175,11 @@ _NONRIGID_SCALE = 2.5
 
 
 @dataclasses.dataclass(frozen=True)
-class Registration3DConfig(Config):
+class Registration3DConfig(RegistrationConfig):
     """Sizes, budget and read-out of the benchmark (lengths in object diameters).
 
+    The read-out fields are :class:`RegistrationConfig`'s, the knobs ``diffreg register``
+    takes from a model's saved config; the others size the data, the models and the training.
     points: points per view. superpoints: coarse superpoints per view (farthest point sampling).
     train_pairs: training pairs (shared by every learned row). test_pairs: pairs per test set.
     train_overlap: overlap range of the training pairs (covers both test presets).
@@ -221,8 +222,6 @@ class Registration3DConfig(Config):
     data_seed: seed of the mesh split and of the training and test pairs.
     """
 
-    points: int = 1024
-    superpoints: int = 128
     train_pairs: int = 1024
     test_pairs: int = 100
     train_overlap: Tuple[float, float] = (0.1, 1.0)
@@ -242,27 +241,14 @@ class Registration3DConfig(Config):
     head_layers: int = 4
     head_matchability: Optional[float] = None
     knn: int = 16
-    voxel_size: float = 0.08
     match_radius: float = 0.06
-    steps: int = 4
-    warm_start_t: int = 300
-    warm_steps: int = 3
-    threshold: float = 0.1
-    ransac_iterations: int = 1000
-    ransac_tau: float = 0.08
-    fitness_candidates: int = 1000
-    fitness_radius: float = 0.02
-    fitness_matchability: bool = True
-    flow_fitness_radius: float = 0.05
-    nonrigid_combine: str = "rows"
     icp: bool = False
-    fpfh_voxel: float = 0.03
     cpd_max_points: int = 256
     cpd_iterations: int = 50
     data_seed: int = 0
 
     BOUNDS: ClassVar[Mapping[str, tuple]] = {
-        "train_rotation_deg": (0, 180), "test_rotation_deg": (0, 180),
+        **RegistrationConfig.BOUNDS, "train_rotation_deg": (0, 180), "test_rotation_deg": (0, 180),
     }  # fmt: skip
     #: switched-off experiments of saved configs (the shipped weights hold them off)
     RETIRED: ClassVar[Mapping[str, tuple]] = {
@@ -301,7 +287,6 @@ class Registration3DConfig(Config):
         for name in ("lr", "match_radius"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: expected a number > 0, got {getattr(self, name)!r}")
-        self.readout()  # the read-out's own checks (radii, threshold, combine)
         if not isinstance(self.test_sets, tuple):
             raise ValueError(f"test_sets: expected a tuple of str, got {self.test_sets!r}")
         for entry in self.test_sets:
