@@ -42,6 +42,7 @@ from diffreg_plugin.registry import (
 from diffreg_plugin.wrap import (
     WrapState,
     add_diffusion_loss,
+    clip_grad_norm_,
     get_state,
     is_wrapped,
     pop_diffusion_loss,
@@ -75,6 +76,7 @@ __all__ = [
     "WrapState",
     "add_diffusion_loss",
     "apply_transform",
+    "clip_grad_norm_",
     "create_denoiser",
     "dual_softmax",
     "extract_matches",

@@ -75,6 +75,7 @@ from diffreg_plugin.config import Config
 from diffreg_plugin.losses import focal_loss
 from diffreg_plugin.positional import rope_2d
 from diffreg_plugin.projections import dual_softmax
+from diffreg_plugin.wrap import clip_grad_norm_
 
 __all__ = [
     "SIZE_MULTIPLE",
@@ -1215,9 +1216,9 @@ def training_step(
     if optimizer is not None:
         optimizer.zero_grad(set_to_none=True)
         data["loss"].backward()
-        if clip is not None:
+        if clip is not None:  # a wrapped host's head apart from the host (see clip_grad_norm_)
             params = [p for g in optimizer.param_groups for p in g["params"]]
-            torch.nn.utils.clip_grad_norm_(params, clip)
+            clip_grad_norm_(host, clip, params)
         optimizer.step()
     return {k: float(v) for k, v in data["loss_scalars"].items()}
 

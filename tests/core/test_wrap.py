@@ -27,6 +27,7 @@ from toy_hosts import (  # tests/support is on sys.path (pyproject: pythonpath)
     mutual_matches,
 )
 
+import diffreg_plugin as drp
 from diffreg_plugin.api import create_denoiser
 from diffreg_plugin.registry import ADAPTERS
 from diffreg_plugin.wrap import (
@@ -531,3 +532,54 @@ def test_deepcopy_survives_a_collected_external_loss_module():
     gc.collect()  # the caller kept no reference to the loss module
     clone = copy.deepcopy(host)
     assert is_wrapped(clone)
+
+
+# ----- clipping a wrapped host --------------------------------------------------------------------
+def _backward(host: nn.Module, scale_head: float = 1.0) -> None:
+    host.train()
+    data = make_batch()
+    _, loss, _ = run(host, data)
+    host.zero_grad(set_to_none=True)
+    loss["loss"].backward()
+    if is_wrapped(host) and scale_head != 1.0:
+        for p in host.diffreg_head.parameters():
+            p.grad.mul_(scale_head)  # a head whose gradient is much larger than the host's
+
+
+def test_clip_grad_norm_clips_the_head_apart_from_the_host():
+    _, host = wrapped_pair()
+    own = [p for n, p in host.named_parameters() if not n.startswith("diffreg_head.")]
+    _backward(host, scale_head=1e3)
+    grads = [p.grad.clone() for p in own]
+    reference = torch.cat([g.flatten() for g in grads]).norm()  # the host's group alone
+    own_norm, head_norm = drp.clip_grad_norm_(host, 0.01)
+    torch.testing.assert_close(own_norm, reference)
+    for p, g in zip(own, grads):  # the head's norm did not shrink the host's step
+        torch.testing.assert_close(p.grad, g * (0.01 / (reference + 1e-6)))
+    head_grads = [p.grad for p in host.diffreg_head.parameters()]
+    assert head_norm > 1.0 and torch.linalg.vector_norm(
+        torch.cat([g.flatten() for g in head_grads])
+    ) == pytest.approx(0.01, rel=1e-4)
+    # one clip over both, as torch does: the host's step shrinks by the head's norm
+    _backward(host, scale_head=1e3)
+    torch.nn.utils.clip_grad_norm_(list(host.parameters()), 0.01)
+    shrunk = torch.cat([p.grad.flatten() for p in own]).norm()
+    assert shrunk < 0.01 * 1e-2
+
+
+def test_clip_grad_norm_on_an_unwrapped_host_is_torchs():
+    host, twin = make_host(), make_host()
+    for h in (host, twin):
+        _backward(h)
+    own_norm, head_norm = drp.clip_grad_norm_(host, 0.05)
+    reference = torch.nn.utils.clip_grad_norm_(list(twin.parameters()), 0.05)
+    assert head_norm is None and torch.equal(own_norm, reference)
+    for a, b in zip(host.parameters(), twin.parameters()):
+        assert torch.equal(a.grad, b.grad)
+    extra = nn.Parameter(torch.ones(3))
+    extra.grad = torch.full((3,), 100.0)  # e.g. a loss module's parameter in the optimizer
+    drp.clip_grad_norm_(host, 0.05, [*host.parameters(), extra])
+    assert extra.grad.norm() <= 0.05 + 1e-6
+    for bad, error in ((0, ValueError), (float("nan"), ValueError), (True, TypeError)):
+        with pytest.raises(error, match="max_norm"):
+            drp.clip_grad_norm_(host, bad)

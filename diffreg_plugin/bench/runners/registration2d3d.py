@@ -89,7 +89,7 @@ from diffreg_plugin.config import Config
 from diffreg_plugin.denoiser import MatchingMatrixDenoiser, create_denoiser
 from diffreg_plugin.hosts.matr2d3d import Matr2D3DHost, Matr2D3DHostLoss, make_matr2d3d_batch
 from diffreg_plugin.pnp import weighted_pnp
-from diffreg_plugin.wrap import unwrap, wrap
+from diffreg_plugin.wrap import clip_grad_norm_, unwrap, wrap
 
 __all__ = [
     "QUICK",
@@ -480,7 +480,8 @@ def build_head(cfg: Registration2D3DConfig, seed: int, embedding: str) -> Matchi
 def train(host: torch.nn.Module, loss_fn: Matr2D3DHostLoss, batches: Sequence[dict],
           cfg: Registration2D3DConfig, tick: Callable[[float], None] = lambda v: None,
           ) -> Dict[str, Any]:  # fmt: skip
-    """Adam, warm-up + cosine, clip 1; the batch order comes from data_seed alone."""
+    """Adam, warm-up + cosine, clip 1 (host and head apart); the batch order comes from data_seed
+    alone."""
     params = [p for p in host.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=cfg.lr)
     total = cfg.iterations
@@ -495,7 +496,7 @@ def train(host: torch.nn.Module, loss_fn: Matr2D3DHostLoss, batches: Sequence[di
         info = loss_fn(data, out)
         opt.zero_grad(set_to_none=True)
         info["loss"].backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        clip_grad_norm_(host, 1.0, params)  # a wrapped host's head apart from the host
         opt.step()
         sched.step()
         losses.append(float(info["loss"].detach()))

@@ -122,7 +122,7 @@ from diffreg_plugin.pipelines.registration import (
     pose_check,
     read_matches,
 )
-from diffreg_plugin.wrap import get_state, is_wrapped, unwrap, wrap
+from diffreg_plugin.wrap import clip_grad_norm_, get_state, is_wrapped, unwrap, wrap
 
 __all__ = [
     "ORDERING",
@@ -555,7 +555,7 @@ def train(
         info = loss_fn(host(data))
         optimizer.zero_grad(set_to_none=True)
         info["loss"].backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        clip_grad_norm_(host, 1.0, params)  # a wrapped host's head apart from the host
         optimizer.step()
         schedule.step()
         losses.append(float(info["loss"].detach()))
