@@ -42,10 +42,17 @@ def scipy_spatial():
     return scipy.spatial
 
 
-def check_points(name: str, points: object) -> np.ndarray:
-    arr = np.asarray(points, dtype=np.float64)
+def check_points(name: str, points: object, minimum: int = 0) -> np.ndarray:
+    """``points`` as a finite (N, 3) float64 array of at least ``minimum`` points; else an error
+    naming ``name``."""
+    try:
+        arr = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name}: expected an (N, 3) array, got {type(points).__name__}") from None
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise ValueError(f"{name}: expected an array of shape (N, 3), got {arr.shape}")
+    if len(arr) < minimum:
+        raise ValueError(f"{name}: expected at least {minimum} points, got {len(arr)}")
     if not np.isfinite(arr).all():
         raise ValueError(f"{name}: contains NaN or Inf values")
     return arr

@@ -12,28 +12,15 @@ from typing import Tuple
 import numpy as np
 
 from diffreg_plugin._checks import check_int, check_positive
+from diffreg_plugin.io.pointclouds import check_points
 
-__all__ = ["check_cloud", "fpfh_ransac"]
+__all__ = ["fpfh_ransac"]
 
 _OPEN3D_HINT = (
     "fpfh_ransac needs open3d: install the 'open3d' extra (pip install 'diffreg-plugin[open3d]') "
     "or the package itself (pip install open3d-cpu, or open3d; on Debian open3d also needs the "
     "system library libusb-1.0-0)"
 )
-
-
-def check_cloud(name: str, value: object, minimum: int) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise TypeError(f"{name}: expected an (N, 3) array, got {type(value).__name__}") from None
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"{name}: expected an array of shape (N, 3), got {arr.shape}")
-    if len(arr) < minimum:
-        raise ValueError(f"{name}: expected at least {minimum} points, got {len(arr)}")
-    if not np.isfinite(arr).all():
-        raise ValueError(f"{name}: contains NaN or Inf values")
-    return arr
 
 
 def fpfh_ransac(
@@ -79,7 +66,7 @@ def fpfh_ransac(
         ImportError: when open3d is not installed (says what to install).
         ValueError: naming the argument for bad inputs.
     """
-    src_np, tgt_np = check_cloud("src", src, 8), check_cloud("tgt", tgt, 8)
+    src_np, tgt_np = check_points("src", src, 8), check_points("tgt", tgt, 8)
     voxel = check_positive("voxel_size", voxel_size)
     iters = check_int("max_iterations", max_iterations, 1)
     conf = check_positive("confidence", confidence)

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from diffreg_plugin.hosts.zoo import weights_path
+from diffreg_plugin.hosts.zoo import load_pretrained, weights_path
 from diffreg_plugin.io.images import load_image
 
 __all__ = [
@@ -53,24 +53,13 @@ def load_pipeline(
             ``head`` module, a host that is not an ``ELoFTRHost`` or a head whose ``feat_dim``
             differs from the host's width.
     """
-    from diffreg_plugin.checkpoint import load_modules
     from diffreg_plugin.hosts.eloftr import ELoFTRHost
 
-    path = Path(checkpoint_path) if checkpoint_path is not None else weights_path("image2d")
-    if checkpoint_path is None and not path.is_file():
-        raise ValueError(
-            f"--checkpoint: no shipped weights at {path}; train them with python -m "
-            "diffreg_plugin.bench.runners.train_demo_weights --tasks image2d, or pass --checkpoint"
-        )
     try:
-        modules, metadata = load_modules(path, map_location="cpu")
+        modules, metadata = load_pretrained("image2d", checkpoint_path)
     except ValueError as err:
         raise ValueError(f"--checkpoint: {err}") from None
-    for key in ("host", "head"):
-        if key not in modules:
-            raise ValueError(
-                f"--checkpoint: {path} needs modules 'host' and 'head', found {sorted(modules)}"
-            )
+    path = weights_path("image2d") if checkpoint_path is None else Path(checkpoint_path)
     host, head = modules["host"], modules["head"]
     if not isinstance(host, ELoFTRHost):
         raise ValueError(

@@ -20,7 +20,8 @@ from typing import Tuple
 import numpy as np
 
 from diffreg_plugin._checks import check_int, check_positive
-from diffreg_plugin.pipelines.fpfh import check_cloud, fpfh_ransac
+from diffreg_plugin.io.pointclouds import check_points
+from diffreg_plugin.pipelines.fpfh import fpfh_ransac
 
 __all__ = ["cpd_nonrigid", "fpfh_ransac"]
 
@@ -79,7 +80,7 @@ def cpd_nonrigid(
         ImportError: when pycpd is not installed (says what to install).
         ValueError: naming the argument for bad inputs.
     """
-    src_np, tgt_np = check_cloud("src", src, 3), check_cloud("tgt", tgt, 3)
+    src_np, tgt_np = check_points("src", src, 3), check_points("tgt", tgt, 3)
     beta = check_positive("beta", beta)
     lam = check_positive("lam", lam)
     w = check_positive("w", w, allow_zero=True)
